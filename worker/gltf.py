@@ -1,0 +1,436 @@
+"""Strict, bounded reading and writing of glTF 2.0 containers (GLB and embedded .gltf).
+
+Why our own container code rather than pygltflib or trimesh: the files come from users, so every
+length and count is checked against the real size of the file *before* anything is allocated,
+and every failure becomes an :class:`~worker.errors.InvalidMesh` with a stable reason. pygltflib
+reads chunk lengths and accessors without such checks and raises assorted exceptions; trimesh
+reorders nodes. On output we keep the source's JSON dict verbatim (every extension and extra
+survives), which a dataclass round trip does not guarantee. The GLB container itself is a
+12-byte header and two chunks, so there is little code to own.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+import struct
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from worker.errors import InvalidMesh, MeshTooLarge
+
+GLB_MAGIC = b"glTF"
+CHUNK_JSON = 0x4E4F534A
+CHUNK_BIN = 0x004E4942
+
+COMPONENT_DTYPES: dict[int, np.dtype] = {
+    5120: np.dtype("<i1"),
+    5121: np.dtype("<u1"),
+    5122: np.dtype("<i2"),
+    5123: np.dtype("<u2"),
+    5125: np.dtype("<u4"),
+    5126: np.dtype("<f4"),
+}
+TYPE_SIZES = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+#: Divisors of normalized integer accessors (glTF 2.0 §3.11).
+NORMALIZE_DIV = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
+#: Extensions we can honour when a file marks them required.
+SUPPORTED_REQUIRED_EXTENSIONS = {"KHR_mesh_quantization", "KHR_texture_transform", "KHR_materials_emissive_strength"}
+EMBEDDED_PREFIXES = ("data:application/octet-stream;base64,", "data:application/gltf-buffer;base64,")
+
+
+@dataclass
+class GltfDocument:
+    """A parsed glTF asset: its JSON dict and the bytes of each buffer."""
+
+    json: dict[str, Any]
+    buffers: list[bytes]
+    is_glb: bool
+    file_size: int
+    _cache: dict[int, np.ndarray] = field(default_factory=dict, repr=False)
+
+    # ------------------------------------------------------------------ accessors
+    def accessor(self, index: Any) -> np.ndarray:
+        """Decode accessor ``index`` to a float64 or integer array of shape (count, components)."""
+        if not isinstance(index, int) or not 0 <= index < len(self.json.get("accessors", [])):
+            raise InvalidMesh("bad_reference", f"accessor index {index!r} does not exist")
+        if index not in self._cache:
+            self._cache[index] = _read_accessor(self, index)
+        return self._cache[index]
+
+    def accessor_count(self, index: int) -> int:
+        acc = self.json["accessors"][index]
+        return int(acc.get("count", 0))
+
+
+# ---------------------------------------------------------------------- parsing
+def sniff_gltf(data: bytes) -> str | None:
+    """Return "glb" or "gltf" when the bytes look like one, else None (content, not name)."""
+    if data[:4] == GLB_MAGIC:
+        return "glb"
+    head = data[:64].lstrip()
+    if head.startswith(b"{"):
+        return "gltf"
+    return None
+
+
+def parse_gltf(data: bytes, *, max_json_bytes: int = 64 << 20) -> GltfDocument:
+    """Parse GLB or .gltf bytes; every chunk length and buffer size is checked against the data."""
+    kind = sniff_gltf(data)
+    if kind is None:
+        raise InvalidMesh("not_gltf", "the file is neither a GLB nor a glTF JSON document")
+    if kind == "glb":
+        doc_json, bin_chunk = _parse_glb(data, max_json_bytes)
+    else:
+        if len(data) > max_json_bytes:
+            raise MeshTooLarge("file_too_large", f"glTF JSON larger than {max_json_bytes} bytes")
+        doc_json = _parse_json(data)
+        bin_chunk = None
+    _check_asset(doc_json)
+    buffers = _resolve_buffers(doc_json, bin_chunk, is_glb=kind == "glb")
+    _check_images(doc_json)
+    return GltfDocument(json=doc_json, buffers=buffers, is_glb=kind == "glb", file_size=len(data))
+
+
+def _parse_glb(data: bytes, max_json_bytes: int) -> tuple[dict[str, Any], bytes | None]:
+    if len(data) < 20:
+        raise InvalidMesh("truncated", "GLB shorter than its 12-byte header and first chunk header")
+    _, version, length = struct.unpack_from("<4sII", data, 0)
+    if version != 2:
+        raise InvalidMesh("unsupported_version", f"GLB version {version}; only glTF 2.0 is supported")
+    if length > len(data):
+        raise InvalidMesh("truncated", f"GLB header says {length} bytes, the file has {len(data)}")
+    offset = 12
+    json_chunk: bytes | None = None
+    bin_chunk: bytes | None = None
+    index = 0
+    while offset + 8 <= length:
+        chunk_len, chunk_type = struct.unpack_from("<II", data, offset)
+        start = offset + 8
+        end = start + chunk_len
+        if end > length:
+            raise InvalidMesh("truncated", f"GLB chunk {index} runs past the end of the file")
+        if index == 0:
+            if chunk_type != CHUNK_JSON:
+                raise InvalidMesh("malformed", "the first GLB chunk is not JSON")
+            if chunk_len > max_json_bytes:
+                raise MeshTooLarge("file_too_large", f"GLB JSON chunk larger than {max_json_bytes} bytes")
+            json_chunk = data[start:end]
+        elif index == 1 and chunk_type == CHUNK_BIN:
+            bin_chunk = data[start:end]
+        offset = end + (-chunk_len % 4)  # chunks are 4-byte aligned by the spec; be lenient
+        index += 1
+    if json_chunk is None:
+        raise InvalidMesh("truncated", "GLB has no JSON chunk")
+    return _parse_json(json_chunk), bin_chunk
+
+
+def _parse_json(raw: bytes) -> dict[str, Any]:
+    try:
+        doc = json.loads(raw.decode("utf-8").rstrip(" \x00"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise InvalidMesh("malformed", f"glTF JSON cannot be parsed: {exc}") from None
+    if not isinstance(doc, dict):
+        raise InvalidMesh("malformed", "glTF JSON is not an object")
+    return doc
+
+
+def _check_asset(doc: dict[str, Any]) -> None:
+    asset = doc.get("asset")
+    if not isinstance(asset, dict) or not str(asset.get("version", "")).startswith("2."):
+        raise InvalidMesh("unsupported_version", "asset.version must be 2.x (glTF 2.0)")
+    required = set(doc.get("extensionsRequired", []) or [])
+    unsupported = sorted(required - SUPPORTED_REQUIRED_EXTENSIONS)
+    if unsupported:
+        raise InvalidMesh(
+            "unsupported_extension",
+            f"required glTF extensions not supported: {', '.join(unsupported)} (decompress the file first)",
+        )
+    for key in ("accessors", "bufferViews", "buffers", "meshes", "nodes", "scenes", "animations"):
+        if key in doc and not isinstance(doc[key], list):
+            raise InvalidMesh("malformed", f"'{key}' must be a list")
+
+
+def _resolve_buffers(doc: dict[str, Any], bin_chunk: bytes | None, *, is_glb: bool) -> list[bytes]:
+    out: list[bytes] = []
+    for i, buf in enumerate(doc.get("buffers", [])):
+        if not isinstance(buf, dict):
+            raise InvalidMesh("malformed", f"buffer {i} is not an object")
+        byte_length = buf.get("byteLength")
+        if not isinstance(byte_length, int) or byte_length < 0:
+            raise InvalidMesh("malformed", f"buffer {i} has no valid byteLength")
+        uri = buf.get("uri")
+        if uri is None:
+            if not is_glb or i != 0 or bin_chunk is None:
+                raise InvalidMesh("missing_buffer", f"buffer {i} has no data (no uri and no GLB BIN chunk)")
+            data = bin_chunk
+        elif not isinstance(uri, str):
+            raise InvalidMesh("malformed", f"buffer {i} uri is not a string")
+        elif uri.startswith("data:"):
+            if is_glb:
+                raise InvalidMesh("data_uri", f"buffer {i} of a GLB uses a data URI; GLB data belongs in the BIN chunk")
+            prefix = next((p for p in EMBEDDED_PREFIXES if uri.startswith(p)), None)
+            if prefix is None:
+                raise InvalidMesh("data_uri", f"buffer {i} data URI is not base64 application/octet-stream")
+            try:
+                data = base64.b64decode(uri[len(prefix) :], validate=True)
+            except (binascii.Error, ValueError):
+                raise InvalidMesh("malformed", f"buffer {i} data URI is not valid base64") from None
+        else:
+            raise InvalidMesh("external_uri", f"buffer {i} refers to an external file ({uri[:60]!r}); embed it")
+        if byte_length > len(data):
+            raise InvalidMesh("truncated", f"buffer {i} claims {byte_length} bytes, only {len(data)} present")
+        out.append(data)
+    return out
+
+
+def _check_images(doc: dict[str, Any]) -> None:
+    for i, img in enumerate(doc.get("images", []) or []):
+        uri = img.get("uri") if isinstance(img, dict) else None
+        if isinstance(uri, str) and not uri.startswith("data:"):
+            raise InvalidMesh("external_uri", f"image {i} refers to an external file ({uri[:60]!r}); embed it")
+
+
+def _read_accessor(doc: GltfDocument, index: int) -> np.ndarray:
+    acc = doc.json["accessors"][index]
+    ctype = acc.get("componentType")
+    atype = acc.get("type")
+    count = acc.get("count")
+    if ctype not in COMPONENT_DTYPES or atype not in TYPE_SIZES or not isinstance(count, int) or count < 0:
+        raise InvalidMesh("malformed", f"accessor {index} has an invalid componentType, type or count")
+    dtype = COMPONENT_DTYPES[ctype]
+    ncomp = TYPE_SIZES[atype]
+    elem = dtype.itemsize * ncomp
+    if "bufferView" in acc:
+        view = _buffer_view(doc, acc["bufferView"])
+        data, stride = view
+        stride = stride or elem
+        offset = acc.get("byteOffset", 0)
+        if not isinstance(offset, int) or offset < 0:
+            raise InvalidMesh("malformed", f"accessor {index} byteOffset is invalid")
+        needed = 0 if count == 0 else offset + stride * (count - 1) + elem
+        if needed > len(data):
+            raise InvalidMesh(
+                "accessor_out_of_bounds",
+                f"accessor {index} needs {needed} bytes of its buffer view, which has {len(data)}",
+            )
+        if count == 0:
+            arr = np.zeros((0, ncomp), dtype=dtype)
+        else:
+            raw = np.frombuffer(data, dtype=np.uint8, count=needed - offset, offset=offset)
+            rows = np.lib.stride_tricks.as_strided(raw, shape=(count, elem), strides=(stride, 1))
+            arr = np.ascontiguousarray(rows).view(dtype).reshape(count, ncomp)
+    else:
+        if count > doc.file_size * 4 + 1024:
+            # No data at all backs a zero-filled accessor; a huge count is a memory attack, not a mesh.
+            raise InvalidMesh("accessor_out_of_bounds", f"accessor {index} claims {count} elements with no data")
+        arr = np.zeros((count, ncomp), dtype=dtype)
+    sparse = acc.get("sparse")
+    if sparse is not None:
+        arr = _apply_sparse(doc, index, arr, sparse, dtype, ncomp)
+    if acc.get("normalized") and ctype in NORMALIZE_DIV:
+        return np.maximum(arr.astype(np.float64) / NORMALIZE_DIV[ctype], -1.0)
+    if ctype == 5126:
+        return arr.astype(np.float64)
+    return arr
+
+
+def _buffer_view(doc: GltfDocument, view_index: Any) -> tuple[bytes | memoryview, int | None]:
+    views = doc.json.get("bufferViews", [])
+    if not isinstance(view_index, int) or not 0 <= view_index < len(views):
+        raise InvalidMesh("bad_reference", f"bufferView {view_index!r} does not exist")
+    view = views[view_index]
+    buf_index = view.get("buffer")
+    if not isinstance(buf_index, int) or not 0 <= buf_index < len(doc.buffers):
+        raise InvalidMesh("bad_reference", f"bufferView {view_index} refers to a missing buffer")
+    offset = view.get("byteOffset", 0)
+    length = view.get("byteLength")
+    if not isinstance(offset, int) or not isinstance(length, int) or offset < 0 or length < 0:
+        raise InvalidMesh("malformed", f"bufferView {view_index} has an invalid byteOffset or byteLength")
+    buf = doc.buffers[buf_index]
+    if offset + length > len(buf):
+        raise InvalidMesh("accessor_out_of_bounds", f"bufferView {view_index} runs past the end of its buffer")
+    stride = view.get("byteStride")
+    if stride is not None and (not isinstance(stride, int) or not 4 <= stride <= 252):
+        raise InvalidMesh("malformed", f"bufferView {view_index} has an invalid byteStride")
+    return memoryview(buf)[offset : offset + length], stride
+
+
+def _apply_sparse(
+    doc: GltfDocument, index: int, arr: np.ndarray, sparse: dict[str, Any], dtype: np.dtype, ncomp: int
+) -> np.ndarray:
+    try:
+        count = int(sparse["count"])
+        idx_spec, val_spec = sparse["indices"], sparse["values"]
+        idx_dtype = COMPONENT_DTYPES[idx_spec["componentType"]]
+        idx_data, _ = _buffer_view(doc, idx_spec["bufferView"])
+        val_data, _ = _buffer_view(doc, val_spec["bufferView"])
+        io, vo = int(idx_spec.get("byteOffset", 0)), int(val_spec.get("byteOffset", 0))
+    except (KeyError, TypeError, ValueError):
+        raise InvalidMesh("malformed", f"accessor {index} has a malformed sparse section") from None
+    if (
+        count < 0
+        or io + count * idx_dtype.itemsize > len(idx_data)
+        or vo + count * dtype.itemsize * ncomp > len(val_data)
+    ):
+        raise InvalidMesh("accessor_out_of_bounds", f"accessor {index} sparse data runs past its buffer view")
+    idx = np.frombuffer(idx_data, dtype=idx_dtype, count=count, offset=io).astype(np.int64)
+    vals = np.frombuffer(val_data, dtype=dtype, count=count * ncomp, offset=vo).reshape(count, ncomp)
+    if count and (idx.min() < 0 or idx.max() >= len(arr)):
+        raise InvalidMesh("accessor_out_of_bounds", f"accessor {index} sparse indices out of range")
+    arr = arr.copy()
+    arr[idx] = vals
+    return arr
+
+
+# ---------------------------------------------------------------------- scene graph
+def node_local_matrix(node: dict[str, Any]) -> np.ndarray:
+    """4×4 local transform of a node: its ``matrix`` (column-major) or T·R·S."""
+    if "matrix" in node:
+        m = np.asarray(node["matrix"], dtype=np.float64)
+        if m.shape != (16,):
+            raise InvalidMesh("malformed", "node.matrix must have 16 numbers")
+        return m.reshape(4, 4).T
+    return trs_matrix(
+        np.asarray(node.get("translation", [0.0, 0.0, 0.0]), dtype=np.float64),
+        np.asarray(node.get("rotation", [0.0, 0.0, 0.0, 1.0]), dtype=np.float64),
+        np.asarray(node.get("scale", [1.0, 1.0, 1.0]), dtype=np.float64),
+    )
+
+
+def trs_matrix(t: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Compose translation, unit quaternion (x, y, z, w) and scale into a 4×4 matrix."""
+    if t.shape != (3,) or q.shape != (4,) or s.shape != (3,):
+        raise InvalidMesh("malformed", "node translation/rotation/scale have the wrong length")
+    n = np.linalg.norm(q)
+    x, y, z, w = q / n if n > 0 else (0.0, 0.0, 0.0, 1.0)
+    rot = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    m = np.eye(4)
+    m[:3, :3] = rot * s[None, :]
+    m[:3, 3] = t
+    return m
+
+
+def scene_world_matrices(doc: dict[str, Any], local: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
+    """World matrix of every node reachable from the default scene (cycles refused).
+
+    ``local`` overrides the local matrices of some nodes (used when evaluating animations).
+    """
+    nodes = doc.get("nodes", []) or []
+    scenes = doc.get("scenes", []) or []
+    if scenes:
+        scene_index = doc.get("scene", 0)
+        if not isinstance(scene_index, int) or not 0 <= scene_index < len(scenes):
+            raise InvalidMesh("bad_reference", f"default scene {scene_index!r} does not exist")
+        roots = list(scenes[scene_index].get("nodes", []) or [])
+    else:
+        children = {c for n in nodes for c in (n.get("children", []) or [])}
+        roots = [i for i in range(len(nodes)) if i not in children]
+    world: dict[int, np.ndarray] = {}
+    stack: list[tuple[int, np.ndarray]] = [(r, np.eye(4)) for r in reversed(roots)]
+    while stack:
+        idx, parent = stack.pop()
+        if not isinstance(idx, int) or not 0 <= idx < len(nodes):
+            raise InvalidMesh("bad_reference", f"node {idx!r} does not exist")
+        if idx in world:
+            raise InvalidMesh("malformed", f"node {idx} appears twice in the scene graph (cycle or shared child)")
+        node = nodes[idx]
+        m = parent @ (local[idx] if local is not None and idx in local else node_local_matrix(node))
+        world[idx] = m
+        for c in reversed(node.get("children", []) or []):
+            stack.append((c, m))
+    return world
+
+
+# ---------------------------------------------------------------------- writing
+def write_glb(doc_json: dict[str, Any], bin_data: bytes) -> bytes:
+    """Serialise a JSON dict and one binary buffer as a GLB (4-byte aligned chunks)."""
+    raw = json.dumps(doc_json, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    raw += b" " * (-len(raw) % 4)
+    bin_data = bin_data + b"\x00" * (-len(bin_data) % 4)
+    total = 12 + 8 + len(raw) + (8 + len(bin_data) if bin_data else 0)
+    out = bytearray(struct.pack("<4sII", GLB_MAGIC, 2, total))
+    out += struct.pack("<II", len(raw), CHUNK_JSON) + raw
+    if bin_data:
+        out += struct.pack("<II", len(bin_data), CHUNK_BIN) + bin_data
+    return bytes(out)
+
+
+class BinaryBuilder:
+    """Appends typed arrays to one binary buffer, creating bufferViews and accessors in a JSON doc."""
+
+    def __init__(self, doc_json: dict[str, Any], initial: bytes = b"") -> None:
+        self.doc = doc_json
+        self.parts: list[bytes] = [initial]
+        self.size = len(initial)
+        self.doc.setdefault("bufferViews", [])
+        self.doc.setdefault("accessors", [])
+
+    def add_view(self, payload: bytes, target: int | None = None) -> int:
+        pad = -self.size % 4
+        if pad:
+            self.parts.append(b"\x00" * pad)
+            self.size += pad
+        view: dict[str, Any] = {"buffer": 0, "byteOffset": self.size, "byteLength": len(payload)}
+        if target is not None:
+            view["target"] = target
+        self.parts.append(payload)
+        self.size += len(payload)
+        self.doc["bufferViews"].append(view)
+        return len(self.doc["bufferViews"]) - 1
+
+    def add_accessor(
+        self,
+        array: np.ndarray,
+        atype: str,
+        *,
+        normalized: bool = False,
+        with_bounds: bool = False,
+        target: int | None = None,
+    ) -> int:
+        ctype = next(k for k, v in COMPONENT_DTYPES.items() if v == array.dtype.newbyteorder("<"))
+        arr = np.ascontiguousarray(array.astype(array.dtype.newbyteorder("<")))
+        rows = arr.reshape(arr.shape[0], -1)
+        row_bytes = rows.shape[1] * arr.dtype.itemsize
+        stride = None
+        if target == 34962 and row_bytes % 4:
+            # Vertex attributes must be 4-byte aligned per element: pad each row (e.g. SHORT VEC3 → 8 bytes).
+            stride = row_bytes + (-row_bytes % 4)
+            padded = np.zeros((rows.shape[0], stride), dtype=np.uint8)
+            padded[:, :row_bytes] = rows.view(np.uint8).reshape(rows.shape[0], row_bytes)
+            payload = padded.tobytes()
+        else:
+            payload = arr.tobytes()
+        view = self.add_view(payload, target)
+        if stride is not None:
+            self.doc["bufferViews"][view]["byteStride"] = stride
+        acc: dict[str, Any] = {
+            "bufferView": view,
+            "componentType": ctype,
+            "count": int(arr.shape[0]),
+            "type": atype,
+        }
+        if normalized:
+            acc["normalized"] = True
+        if with_bounds:
+            flat = arr.reshape(arr.shape[0], -1)
+            acc["min"] = [_json_number(v, ctype) for v in flat.min(axis=0)]
+            acc["max"] = [_json_number(v, ctype) for v in flat.max(axis=0)]
+        self.doc["accessors"].append(acc)
+        return len(self.doc["accessors"]) - 1
+
+    def data(self) -> bytes:
+        return b"".join(self.parts)
+
+
+def _json_number(v: Any, ctype: int) -> float | int:
+    return float(v) if ctype == 5126 else int(v)
