@@ -62,8 +62,11 @@ class GltfDocument:
         return self._cache[index]
 
     def accessor_count(self, index: int) -> int:
-        acc = self.json["accessors"][index]
-        return int(acc.get("count", 0))
+        """The element count of accessor ``index``, checked against the bytes that back it (no decoding)."""
+        if not isinstance(index, int) or not 0 <= index < len(self.json.get("accessors", [])):
+            raise InvalidMesh("bad_reference", f"accessor index {index!r} does not exist")
+        _accessor_layout(self, index)
+        return int(self.json["accessors"][index]["count"])
 
 
 # ---------------------------------------------------------------------- parsing
@@ -194,8 +197,11 @@ def _check_images(doc: dict[str, Any]) -> None:
             raise InvalidMesh("external_uri", f"image {i} refers to an external file ({uri[:60]!r}); embed it")
 
 
-def _read_accessor(doc: GltfDocument, index: int) -> np.ndarray:
+def _accessor_layout(doc: GltfDocument, index: int) -> tuple[np.dtype, int, int, bytes | memoryview | None, int, int]:
+    """Validate accessor ``index`` against its buffer view: (dtype, ncomp, count, data, offset, stride)."""
     acc = doc.json["accessors"][index]
+    if not isinstance(acc, dict):
+        raise InvalidMesh("malformed", f"accessor {index} is not an object")
     ctype = acc.get("componentType")
     atype = acc.get("type")
     count = acc.get("count")
@@ -204,19 +210,32 @@ def _read_accessor(doc: GltfDocument, index: int) -> np.ndarray:
     dtype = COMPONENT_DTYPES[ctype]
     ncomp = TYPE_SIZES[atype]
     elem = dtype.itemsize * ncomp
-    if "bufferView" in acc:
-        view = _buffer_view(doc, acc["bufferView"])
-        data, stride = view
-        stride = stride or elem
-        offset = acc.get("byteOffset", 0)
-        if not isinstance(offset, int) or offset < 0:
-            raise InvalidMesh("malformed", f"accessor {index} byteOffset is invalid")
+    if "bufferView" not in acc:
+        if count > doc.file_size * 4 + 1024:
+            # Nothing backs a zero-filled accessor; a huge count is a memory attack, not a mesh.
+            raise InvalidMesh("accessor_out_of_bounds", f"accessor {index} claims {count} elements with no data")
+        return dtype, ncomp, count, None, 0, elem
+    data, stride = _buffer_view(doc, acc["bufferView"])
+    stride = stride or elem
+    offset = acc.get("byteOffset", 0)
+    if not isinstance(offset, int) or offset < 0:
+        raise InvalidMesh("malformed", f"accessor {index} byteOffset is invalid")
+    needed = 0 if count == 0 else offset + stride * (count - 1) + elem
+    if needed > len(data):
+        raise InvalidMesh(
+            "accessor_out_of_bounds",
+            f"accessor {index} claims {count} elements ({needed} bytes) but its buffer view has {len(data)} bytes",
+        )
+    return dtype, ncomp, count, data, offset, stride
+
+
+def _read_accessor(doc: GltfDocument, index: int) -> np.ndarray:
+    acc = doc.json["accessors"][index]
+    dtype, ncomp, count, data, offset, stride = _accessor_layout(doc, index)
+    ctype = acc["componentType"]
+    elem = dtype.itemsize * ncomp
+    if data is not None:
         needed = 0 if count == 0 else offset + stride * (count - 1) + elem
-        if needed > len(data):
-            raise InvalidMesh(
-                "accessor_out_of_bounds",
-                f"accessor {index} needs {needed} bytes of its buffer view, which has {len(data)}",
-            )
         if count == 0:
             arr = np.zeros((0, ncomp), dtype=dtype)
         else:
@@ -224,9 +243,6 @@ def _read_accessor(doc: GltfDocument, index: int) -> np.ndarray:
             rows = np.lib.stride_tricks.as_strided(raw, shape=(count, elem), strides=(stride, 1))
             arr = np.ascontiguousarray(rows).view(dtype).reshape(count, ncomp)
     else:
-        if count > doc.file_size * 4 + 1024:
-            # No data at all backs a zero-filled accessor; a huge count is a memory attack, not a mesh.
-            raise InvalidMesh("accessor_out_of_bounds", f"accessor {index} claims {count} elements with no data")
         arr = np.zeros((count, ncomp), dtype=dtype)
     sparse = acc.get("sparse")
     if sparse is not None:

@@ -219,10 +219,7 @@ def _check_vertex_budget(doc: GltfDocument, mesh_nodes: list[int], max_vertices:
         for prim in j["meshes"][j["nodes"][ni]["mesh"]].get("primitives", []) or []:
             acc = (prim.get("attributes", {}) or {}).get("POSITION")
             if isinstance(acc, int) and 0 <= acc < len(j.get("accessors", [])):
-                count = doc.accessor_count(acc)
-                if not isinstance(count, int):
-                    raise InvalidMesh("malformed", f"accessor {acc} count is not an integer")
-                total += count
+                total += doc.accessor_count(acc)  # bounds-checked against the file before any decoding
     if total > max_vertices:
         raise MeshTooLarge("too_many_vertices", f"the mesh has {total} vertices; the limit is {max_vertices}")
 
