@@ -98,7 +98,9 @@ class AssetWriter:
         material: int | None = None,
         mode: int | None = None,
     ) -> dict[str, Any]:
-        attrs = {"POSITION": self.bin.add_accessor(verts.astype(np.float32), "VEC3", with_bounds=True, target=ARRAY_BUFFER)}
+        attrs = {
+            "POSITION": self.bin.add_accessor(verts.astype(np.float32), "VEC3", with_bounds=True, target=ARRAY_BUFFER)
+        }
         if uvs is not None:
             attrs["TEXCOORD_0"] = self.bin.add_accessor(uvs.astype(np.float32), "VEC2", target=ARRAY_BUFFER)
         prim: dict[str, Any] = {"attributes": attrs}

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from worker.errors import InvalidMesh, MeshTooLarge
+from worker.gltf_schema import check_structure
 
 GLB_MAGIC = b"glTF"
 CHUNK_JSON = 0x4E4F534A
@@ -93,6 +94,7 @@ def parse_gltf(data: bytes, *, max_json_bytes: int = 64 << 20) -> GltfDocument:
         doc_json = _parse_json(data)
         bin_chunk = None
     _check_asset(doc_json)
+    check_structure(doc_json)
     buffers = _resolve_buffers(doc_json, bin_chunk, is_glb=kind == "glb")
     _check_images(doc_json)
     return GltfDocument(json=doc_json, buffers=buffers, is_glb=kind == "glb", file_size=len(data))
@@ -309,7 +311,10 @@ def node_local_matrix(node: dict[str, Any]) -> np.ndarray:
         m = np.asarray(node["matrix"], dtype=np.float64)
         if m.shape != (16,):
             raise InvalidMesh("malformed", "node.matrix must have 16 numbers")
-        return m.reshape(4, 4).T
+        m = m.reshape(4, 4).T
+        if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
+            raise InvalidMesh("malformed", "node.matrix is not an affine transform (last row must be 0 0 0 1)")
+        return m
     return trs_matrix(
         np.asarray(node.get("translation", [0.0, 0.0, 0.0]), dtype=np.float64),
         np.asarray(node.get("rotation", [0.0, 0.0, 0.0, 1.0]), dtype=np.float64),

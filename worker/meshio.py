@@ -13,7 +13,9 @@ Errors are :mod:`worker.errors` types with stable reasons (docs/errors.md).
 
 from __future__ import annotations
 
+import contextlib
 import copy
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -98,8 +100,9 @@ def load_mesh(
 ) -> Mesh:
     """Load every triangle primitive of every mesh node of a GLB/glTF file, in world space."""
     data = _read_bytes(source, max_file_bytes)
-    doc = parse_gltf(data)
-    vertices, faces, instances, warnings = _collect(doc, max_vertices=max_vertices)
+    with _malformed_as_invalid():
+        doc = parse_gltf(data)
+        vertices, faces, instances, warnings = _collect(doc, max_vertices=max_vertices)
     if vertices.shape[0] == 0:
         raise InvalidMesh("no_vertices", "the file contains no mesh vertices")
     if faces.shape[0] == 0:
@@ -171,6 +174,10 @@ def _collect(
         node = j["nodes"][ni]
         mi = node["mesh"]
         mesh = j["meshes"][mi]
+        if not _invertible(world[ni]):
+            # A zero scale hides a node (files use it to hide props); nothing is drawn, nothing to animate.
+            warnings.append(f"node {ni} has a singular transform (zero scale) and is left out")
+            continue
         weights = _morph_weights(node, mesh, weights_override, ni)
         for pi, prim in enumerate(mesh.get("primitives", []) or []):
             mode = prim.get("mode", TRIANGLES)
@@ -318,6 +325,12 @@ def _skin(
     if np.any(lost):
         out[lost] = _transform(world[ni], pos[lost])
     return out
+
+
+def _invertible(m: np.ndarray) -> bool:
+    lin = m[:3, :3]
+    scale = float(np.abs(lin).max())
+    return bool(np.all(np.isfinite(m))) and scale > 0 and abs(float(np.linalg.det(lin))) > 1e-12 * scale**3
 
 
 def _transform(m: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -513,10 +526,27 @@ def sample_animation(glb: str | Path | bytes, t: float, *, animation: int = 0) -
     Evaluates morph-weight and node TRS channels (LINEAR, STEP, CUBICSPLINE; clamped outside the
     keyframe range). Skins are evaluated with the animated joint transforms.
     """
-    doc = parse_gltf(_read_bytes(glb, DEFAULT_MAX_FILE_BYTES))
-    weights, local = evaluate_channels(doc, t, animation=animation)
-    vertices, _, _, _ = _collect(doc, max_vertices=10**9, weights_override=weights, local_override=local)
+    with _malformed_as_invalid():
+        doc = parse_gltf(_read_bytes(glb, DEFAULT_MAX_FILE_BYTES))
+        weights, local = evaluate_channels(doc, t, animation=animation)
+        vertices, _, _, _ = _collect(doc, max_vertices=10**9, weights_override=weights, local_override=local)
     return vertices
+
+
+@contextlib.contextmanager
+def _malformed_as_invalid() -> Iterator[None]:
+    """Last line of defence at the API boundary: a structure the checks above missed is still the file's fault.
+
+    check_structure() and the bounds checks catch the known cases with precise reasons; anything
+    else a hostile file can provoke in the readers (a wrong type deep in an extension, say) must
+    still reach the user as invalid_mesh, not as a traceback.
+    """
+    try:
+        yield
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError, OverflowError, np.linalg.LinAlgError) as exc:
+        raise InvalidMesh(
+            "malformed", f"the glTF structure is inconsistent ({type(exc).__name__}: {exc})"[:300]
+        ) from None
 
 
 def evaluate_channels(

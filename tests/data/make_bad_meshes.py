@@ -87,7 +87,10 @@ def cases() -> dict[str, tuple[bytes, dict]]:
 
     huge = json.loads(json.dumps(doc))
     huge["accessors"][pos]["count"] = 10**9
-    out["mesh_count_1e9.glb"] = (_glb_from(huge, bin_data), {"code": "invalid_mesh", "reason": "accessor_out_of_bounds"})
+    out["mesh_count_1e9.glb"] = (
+        _glb_from(huge, bin_data),
+        {"code": "invalid_mesh", "reason": "accessor_out_of_bounds"},
+    )
 
     view_oob = json.loads(json.dumps(doc))
     view_oob["bufferViews"][0]["byteLength"] = 10**8
