@@ -1,0 +1,51 @@
+# One-command set-up: every target creates .venv and installs what it needs on first use.
+PYTHON ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+VALIDATOR := tools/gltf-validator/node_modules/gltf-validator/package.json
+DEMO_OUT ?= out/demo
+
+.PHONY: demo test test-all lint bench validator openapi bad-files clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[service,dev]'
+	touch $(STAMP)
+
+$(VALIDATOR): tools/gltf-validator/package-lock.json
+	cd tools/gltf-validator && npm ci --no-audit --no-fund --silent
+	touch $(VALIDATOR)
+
+validator: $(VALIDATOR)
+
+## demo: the main job on the bundled example (CPU, no server)
+demo: $(STAMP)
+	$(BIN)/rdmesh inspect examples/robot_dance/mesh.glb
+	$(BIN)/rdmesh silhouettes examples/robot_dance/video_bg.mp4 -o $(DEMO_OUT)/silhouettes.mp4
+	@echo "wrote $(DEMO_OUT)/silhouettes.mp4 (the framed silhouettes the model sees)"
+
+## test: lint + the default test suite (what CI runs)
+test: $(STAMP) $(VALIDATOR)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -m "not slow" -q
+
+test-all: $(STAMP) $(VALIDATOR)
+	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+bench: $(STAMP)
+	$(BIN)/python bench/bench_silhouette.py
+
+openapi: $(STAMP)
+	$(BIN)/python -m service.openapi > openapi.yaml
+
+bad-files: $(STAMP)
+	$(BIN)/python tests/data/make_bad_meshes.py
+
+clean:
+	rm -rf $(VENV) out .pytest_cache .ruff_cache tools/gltf-validator/node_modules
