@@ -526,11 +526,41 @@ def sample_animation(glb: str | Path | bytes, t: float, *, animation: int = 0) -
     Evaluates morph-weight and node TRS channels (LINEAR, STEP, CUBICSPLINE; clamped outside the
     keyframe range). Skins are evaluated with the animated joint transforms.
     """
-    with _malformed_as_invalid():
-        doc = parse_gltf(_read_bytes(glb, DEFAULT_MAX_FILE_BYTES))
-        weights, local = evaluate_channels(doc, t, animation=animation)
-        vertices, _, _, _ = _collect(doc, max_vertices=10**9, weights_override=weights, local_override=local)
-    return vertices
+    return AnimatedAsset(glb).vertices_at(t, animation=animation)
+
+
+class AnimatedAsset:
+    """A glTF file parsed once, evaluated at any time of any of its animations (for baking clips)."""
+
+    def __init__(self, source: str | Path | bytes, *, max_file_bytes: int = DEFAULT_MAX_FILE_BYTES) -> None:
+        with _malformed_as_invalid():
+            self.document = parse_gltf(_read_bytes(source, max_file_bytes))
+            _, self.faces, self.instances, _ = _collect(self.document, max_vertices=10**9)
+
+    @property
+    def animation_names(self) -> list[str]:
+        anims = self.document.json.get("animations", []) or []
+        return [str(a.get("name", f"animation_{i}")) for i, a in enumerate(anims)]
+
+    def duration(self, animation: int = 0) -> tuple[float, float]:
+        """(first, last) keyframe time over every sampler of ``animation``."""
+        with _malformed_as_invalid():
+            anim = (self.document.json.get("animations", []) or [])[animation]
+            lo, hi = np.inf, -np.inf
+            for sampler in anim.get("samplers", []):
+                times = self.document.accessor(sampler["input"])
+                if times.size:
+                    lo, hi = min(lo, float(times.min())), max(hi, float(times.max()))
+        return (0.0, 0.0) if lo > hi else (lo, hi)
+
+    def vertices_at(self, t: float, *, animation: int = 0) -> np.ndarray:
+        """(N, 3) world vertices at time ``t`` in load order (rest pose when the file has no animation)."""
+        with _malformed_as_invalid():
+            weights, local = evaluate_channels(self.document, t, animation=animation)
+            vertices, _, _, _ = _collect(
+                self.document, max_vertices=10**9, weights_override=weights, local_override=local
+            )
+        return vertices
 
 
 @contextlib.contextmanager
