@@ -1,0 +1,385 @@
+"""Building blocks of the R-DMesh VAE: embeddings, attention, neighbour attention, Triflow blocks.
+
+Module and parameter names follow the official state dict (official-format.md §3.1), so official
+checkpoints load strictly. Shapes: B batch, N vertices, K tokens, D model width, H heads, Dh head width.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+HOP_BIAS_EPS = 1e-9  # the release adds this to the hop weights before the log
+
+
+#################################################################################
+#                              Attention maths                                  #
+#################################################################################
+
+
+def attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    bias: torch.Tensor | None = None,
+    key_mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """softmax(q kᵀ / sqrt(Dq) + bias) v.
+
+    q: (B, H, Nq, Dq), k: (B, H, Nk, Dq), v: (B, H, Nk, Dv) -> (B, H, Nq, Dv).
+    bias: additive, broadcastable to (B, H, Nq, Nk); key_mask: (B, Nk) bool, False keys get no weight.
+    """
+    mask = bias
+    if key_mask is not None:
+        keep = key_mask[:, None, None, :]
+        mask = keep if mask is None else mask.masked_fill(~keep, float("-inf"))
+    if mask is not None and mask.dtype != torch.bool:
+        mask = mask.to(q.dtype)
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+
+
+def split_heads(x: torch.Tensor, heads: int) -> torch.Tensor:
+    """(B, N, H·Dh) -> (B, H, N, Dh), head-major feature order."""
+    b, n, c = x.shape
+    return x.view(b, n, heads, c // heads).transpose(1, 2)
+
+
+def merge_heads(x: torch.Tensor) -> torch.Tensor:
+    """(B, H, N, Dh) -> (B, N, H·Dh)."""
+    b, h, n, d = x.shape
+    return x.transpose(1, 2).reshape(b, n, h * d)
+
+
+#################################################################################
+#                               Embeddings                                      #
+#################################################################################
+
+
+class PointEmbed(nn.Module):
+    """Fourier features of xyz (8 octaves of π) plus xyz itself, projected to D."""
+
+    def __init__(self, dim: int, octaves: int = 8):
+        super().__init__()
+        e = torch.pow(2, torch.arange(octaves)).float() * math.pi
+        basis = torch.zeros(3, 3 * octaves)
+        for r in range(3):
+            basis[r, r * octaves : (r + 1) * octaves] = e
+        self.register_buffer("basis", basis)  # (3, 24)
+        self.mlp = nn.Linear(6 * octaves + 3, dim)
+
+    def initialize_weights(self) -> None:
+        """Identity on the first min(D, 51) features, so the embedding starts as the raw features."""
+        with torch.no_grad():
+            self.mlp.weight.zero_()
+            n = min(self.mlp.weight.shape)
+            self.mlp.weight[:n, :n] = torch.eye(n)
+            self.mlp.bias.zero_()
+
+    def forward(self, p: torch.Tensor) -> torch.Tensor:
+        """p: (B, N, 3) -> (B, N, D)."""
+        proj = torch.matmul(p, self.basis)  # (B, N, 24)
+        return self.mlp(torch.cat([proj.sin(), proj.cos(), p], dim=-1))  # (B, N, 51) -> (B, N, D)
+
+
+class TrajEmbed(nn.Module):
+    """NeRF-style encoding of the 3T trajectory values (10 octaves of π, band-major), projected to D."""
+
+    def __init__(self, T: int, dim: int, num_freqs: int = 10):
+        super().__init__()
+        self.register_buffer("freq_bands", torch.pow(2, torch.arange(num_freqs)).float()[:, None])  # (10, 1)
+        self.mlp = nn.Linear(3 * T * (1 + 2 * num_freqs), dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, N, 3T) -> (B, N, D)."""
+        b, n, c = x.shape
+        arg = (x[:, :, None, :] * self.freq_bands * math.pi).reshape(b, n, -1)  # (B, N, 10·3T) band-major
+        return self.mlp(torch.cat([x, arg.sin(), arg.cos()], dim=-1))
+
+
+#################################################################################
+#                     Single-head attention with pre-norms                      #
+#################################################################################
+
+
+class QKVO(nn.Module):
+    """Bias-free q/k/v projections to one head of ``inner`` width and a biased output projection."""
+
+    def __init__(self, query_dim: int, context_dim: int, inner_dim: int, out_dim: int):
+        super().__init__()
+        self.to_q = nn.Linear(query_dim, inner_dim, bias=False)
+        self.to_k = nn.Linear(context_dim, inner_dim, bias=False)
+        self.to_v = nn.Linear(context_dim, inner_dim, bias=False)
+        self.to_out = nn.Linear(inner_dim, out_dim)
+
+
+class PreNormAttention(nn.Module):
+    """LayerNorm on query, key and value inputs, then single-head attention (``fn``)."""
+
+    def __init__(self, query_dim: int, context_dim: int, inner_dim: int, out_dim: int):
+        super().__init__()
+        self.norm_q = nn.LayerNorm(query_dim)
+        self.norm_k = nn.LayerNorm(context_dim)
+        self.norm_v = nn.LayerNorm(context_dim)
+        self.fn = QKVO(query_dim, context_dim, inner_dim, out_dim)
+
+    def project(self, xq: torch.Tensor, xk: torch.Tensor, xv: torch.Tensor):
+        """(B, Nq, Cq), (B, Nk, Ck), (B, Nk, Ck) -> q (B, Nq, I), k (B, Nk, I), v (B, Nk, I)."""
+        return self.fn.to_q(self.norm_q(xq)), self.fn.to_k(self.norm_k(xk)), self.fn.to_v(self.norm_v(xv))
+
+    def forward(
+        self, xq: torch.Tensor, xk: torch.Tensor, xv: torch.Tensor, key_mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """xq: (B, Nq, Cq), xk/xv: (B, Nk, Ck), key_mask: (B, Nk) -> (B, Nq, out_dim)."""
+        q, k, v = self.project(xq, xk, xv)
+        o = attention(q[:, None], k[:, None], v[:, None], key_mask=key_mask)[:, 0]
+        return self.fn.to_out(o)
+
+
+#################################################################################
+#                      Neighbour attention over the mesh graph                  #
+#################################################################################
+
+
+@dataclass
+class NeighbourGraph:
+    """Multi-hop weights of a padded batch, dense (B, N, N) or as neighbour lists (B, N, k).
+
+    ``index`` is −1 where a row is padded; ``weight`` holds the hop weights (0 where padded).
+    """
+
+    dense: torch.Tensor | None = None
+    index: torch.Tensor | None = None
+    weight: torch.Tensor | None = None
+
+    @property
+    def is_sparse(self) -> bool:
+        return self.index is not None
+
+
+def sparse_neighbour_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    index: torch.Tensor,
+    weight: torch.Tensor,
+    *,
+    background: bool = False,
+    key_mask: torch.Tensor | None = None,
+    chunk_bytes: int = 256 << 20,
+) -> torch.Tensor:
+    """Single-head attention of each vertex over its neighbour list, bias ``ln(w + 1e-9)``.
+
+    q, k, v: (B, N, C); index, weight: (B, N, k), index −1 where padded -> (B, N, C).
+    ``background=False``: keys outside the list get no weight (the masked form; memory O(N·k)); a row
+    with no neighbour at all gives 0. ``background=True``: the release's semantics, where every key
+    outside the list (the vertex itself included) keeps the bias ``ln 1e-9``; computed exactly as
+    Σ_list e^s·w·v + 1e-9·Σ_all e^s·v over the matching normaliser, in O(N·k) memory (the all-keys
+    part streams over query chunks in O(N²) time). ``key_mask`` (B, N) excludes keys from that part.
+    """
+    b, n, c = q.shape
+    kk = index.shape[-1]
+    scale = 1.0 / math.sqrt(c)
+    per_row = max(1, (2 * kk * c + 4 * kk + (3 * n if background else 0)) * q.element_size())
+    rows = max(1, min(n, chunk_bytes // per_row))
+    k_flat = k.reshape(b * n, c)
+    v_flat = v.reshape(b * n, c)
+    offs = (torch.arange(b, device=q.device) * n)[:, None, None]
+    log_eps = math.log(HOP_BIAS_EPS)
+    out = torch.empty_like(q)
+    for r0 in range(0, n, rows):
+        r1 = min(n, r0 + rows)
+        idx = index[:, r0:r1]  # (B, c, k)
+        valid = idx >= 0
+        flat = (idx.clamp_min(0) + offs).reshape(-1)
+        kg = k_flat[flat].view(b, r1 - r0, kk, c)  # (B, c, k, C)
+        vg = v_flat[flat].view(b, r1 - r0, kk, c)
+        qc = q[:, r0:r1]  # (B, c, C)
+        raw = torch.einsum("bqc,bqkc->bqk", qc, kg) * scale  # (B, c, k)
+        w = weight[:, r0:r1].to(raw.dtype)
+        neg = torch.full_like(raw, float("-inf"))
+        if not background:
+            s = torch.where(valid, raw + torch.log(w + HOP_BIAS_EPS), neg)
+            p = torch.nan_to_num(torch.softmax(s, dim=-1), nan=0.0)
+            out[:, r0:r1] = torch.einsum("bqk,bqkc->bqc", p, vg)
+            continue
+        s_list = torch.where(valid & (w > 0), raw + torch.log(w), neg)  # e^s·w for the listed keys
+        s_full = torch.einsum("bqc,bnc->bqn", qc, k) * scale + log_eps  # 1e-9·e^s for every key
+        if key_mask is not None:
+            s_full = s_full.masked_fill(~key_mask[:, None, :], float("-inf"))
+        m = torch.maximum(s_list.amax(-1, keepdim=True), s_full.amax(-1, keepdim=True))
+        e_list, e_full = torch.exp(s_list - m), torch.exp(s_full - m)
+        num = torch.einsum("bqk,bqkc->bqc", e_list, vg) + torch.einsum("bqn,bnc->bqc", e_full, v)
+        out[:, r0:r1] = num / (e_list.sum(-1, keepdim=True) + e_full.sum(-1, keepdim=True))
+    return out
+
+
+class NeighbourAttention(PreNormAttention):
+    """Topology-aware single-head self-attention of frame-0 embeddings, bias ``ln(hop weight + 1e-9)``."""
+
+    def __init__(self, dim: int):
+        super().__init__(dim, dim, 2 * dim, dim)
+
+    def initialize_weights(self) -> None:
+        """Identity on the first D columns of ``to_out``, zero bias (the release's init)."""
+        with torch.no_grad():
+            w = self.fn.to_out.weight
+            w.zero_()
+            w[:, : w.shape[0]] = torch.eye(w.shape[0])
+            self.fn.to_out.bias.zero_()
+
+    def forward(
+        self,
+        e: torch.Tensor,
+        graph: NeighbourGraph,
+        valid_mask: torch.Tensor | None = None,
+        mode: str = "dense",
+        chunk_bytes: int = 256 << 20,
+    ) -> torch.Tensor:
+        """e: (B, N, D) -> (B, N, D), residual included.
+
+        ``mode``: ``dense`` uses ``graph.dense`` (B, N, N) as the release does (every key biased, none
+        excluded; with ``valid_mask`` padded keys are excluded, except a vertex's own key);
+        ``sparse`` attends over ``graph.index`` only; ``sparse_official`` gives the dense result
+        from neighbour lists.
+        """
+        q, k, v = self.project(e, e, e)  # (B, N, 2D) each
+        if mode == "dense":
+            if graph.dense is None:
+                raise ValueError("dense neighbour attention needs graph.dense")
+            bias = torch.log(graph.dense.to(q.dtype) + HOP_BIAS_EPS)  # (B, N, N)
+            if valid_mask is not None:
+                n = e.shape[1]
+                keep = valid_mask[:, None, :] | torch.eye(n, dtype=torch.bool, device=e.device)
+                bias = bias.masked_fill(~keep, float("-inf"))
+            o = attention(q[:, None], k[:, None], v[:, None], bias=bias[:, None])[:, 0]
+        else:
+            if graph.index is None or graph.weight is None:
+                raise ValueError(f"{mode} neighbour attention needs neighbour lists")
+            o = sparse_neighbour_attention(
+                q,
+                k,
+                v,
+                graph.index,
+                graph.weight,
+                background=(mode == "sparse_official"),
+                key_mask=valid_mask,
+                chunk_bytes=chunk_bytes,
+            )
+        return e + self.fn.to_out(o)
+
+
+#################################################################################
+#                                   Triflow                                     #
+#################################################################################
+
+
+class TriflowAttention(nn.Module):
+    """One attention map from the geometry stream (q, k) applied to three value streams."""
+
+    def __init__(self, dim: int, heads: int, dim_head: int):
+        super().__init__()
+        inner = heads * dim_head
+        self.heads = heads
+        self.to_q = nn.Linear(dim, inner, bias=False)
+        self.to_k = nn.Linear(dim, inner, bias=False)
+        self.to_v1 = nn.Linear(dim, inner, bias=False)
+        self.to_v2 = nn.Linear(dim, inner, bias=False)
+        self.to_v3 = nn.Linear(dim, inner, bias=False)
+        self.to_out1 = nn.Linear(inner, dim)
+        self.to_out2 = nn.Linear(inner, dim)
+        self.to_out3 = nn.Linear(inner, dim)
+
+    def forward(self, xq, xk, v1, v2, v3, key_mask=None):
+        """xq: (B, Nq, D); xk, v1, v2, v3: (B, Nk, D); key_mask (B, Nk) -> three (B, Nq, D)."""
+        h = self.heads
+        q = split_heads(self.to_q(xq), h)  # (B, H, Nq, Dh)
+        k = split_heads(self.to_k(xk), h)  # (B, H, Nk, Dh)
+        vs = [split_heads(f(x), h) for f, x in ((self.to_v1, v1), (self.to_v2, v2), (self.to_v3, v3))]
+        o = attention(q, k, torch.cat(vs, dim=-1), key_mask=key_mask)  # (B, H, Nq, 3·Dh): one map, 3 streams
+        o1, o2, o3 = (merge_heads(x) for x in o.chunk(3, dim=-1))
+        return self.to_out1(o1), self.to_out2(o2), self.to_out3(o3)
+
+
+class TriflowAttentionBlock(nn.Module):
+    """Pre-norms (query, key, three values) around :class:`TriflowAttention`."""
+
+    def __init__(self, dim: int, heads: int, dim_head: int):
+        super().__init__()
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_k = nn.LayerNorm(dim)
+        self.norm_v1 = nn.LayerNorm(dim)
+        self.norm_v2 = nn.LayerNorm(dim)
+        self.norm_v3 = nn.LayerNorm(dim)
+        self.attn = TriflowAttention(dim, heads, dim_head)
+
+    def forward(self, xq, xk, v1, v2, v3, key_mask=None):
+        """Shapes as :meth:`TriflowAttention.forward`; no residual (the caller adds it)."""
+        return self.attn(
+            self.norm_q(xq), self.norm_k(xk), self.norm_v1(v1), self.norm_v2(v2), self.norm_v3(v3), key_mask
+        )
+
+
+class GEGLU(nn.Module):
+    """value · gelu(gate), value = first half of the features, gate = second half."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (..., 2F) -> (..., F)."""
+        value, gate = x.chunk(2, dim=-1)
+        return value * F.gelu(gate)
+
+
+def _geglu_ffn(dim: int, mult: int = 4) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(dim, 2 * mult * dim), GEGLU(), nn.Linear(mult * dim, dim))
+
+
+class TriflowFFNs(nn.Module):
+    """Three independent GEGLU feed-forward networks, one per stream."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.ffn1 = _geglu_ffn(dim)
+        self.ffn2 = _geglu_ffn(dim)
+        self.ffn3 = _geglu_ffn(dim)
+
+
+class TriflowFeedForward(nn.Module):
+    """Per-stream LayerNorm + GEGLU FFN with residuals."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim)
+        self.norm2 = nn.LayerNorm(dim)
+        self.norm3 = nn.LayerNorm(dim)
+        self.ffn = TriflowFFNs(dim)
+
+    def forward(self, x1, x2, x3):
+        """Three (B, K, D) -> three (B, K, D)."""
+        return (
+            x1 + self.ffn.ffn1(self.norm1(x1)),
+            x2 + self.ffn.ffn2(self.norm2(x2)),
+            x3 + self.ffn.ffn3(self.norm3(x3)),
+        )
+
+
+class TriflowBlock(nn.ModuleList):
+    """Triflow attention (entry 0) then Triflow FFN (entry 1), residual on all three token streams.
+
+    A ModuleList so that parameters are named ``<block>.0.*`` / ``<block>.1.*`` as in the release.
+    """
+
+    def __init__(self, dim: int, heads: int, dim_head: int):
+        super().__init__([TriflowAttentionBlock(dim, heads, dim_head), TriflowFeedForward(dim)])
+
+    def forward(self, t0, t1, t2, xk=None, v1=None, v2=None, v3=None, key_mask=None):
+        """Token streams t0, t1, t2: (B, K, D). Cross-attention to (xk, v1, v2, v3) (B, N, D) if given,
+        else self-attention (q = k = v1 = t0, v2 = t1, v3 = t2). Returns three (B, K, D)."""
+        attn, ffn = self[0], self[1]
+        if xk is None:
+            a0, a1, a2 = attn(t0, t0, t0, t1, t2, key_mask)
+        else:
+            a0, a1, a2 = attn(t0, xk, v1, v2, v3, key_mask)
+        return ffn(t0 + a0, t1 + a1, t2 + a2)
