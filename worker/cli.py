@@ -117,6 +117,72 @@ def inspect(
         typer.echo(f"  warning: {w}")
 
 
+# ---------------------------------------------------------------------- silhouettes
+@app.command()
+@user_errors
+def silhouettes(
+    video: Annotated[Path, typer.Argument(help="An .mp4, .mov, .webm (alpha kept) or .gif file.")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="Where to write the framed silhouette MP4.")],
+    mode: Annotated[str, typer.Option(help="auto, alpha, threshold (black background) or chroma.")] = "auto",
+    chroma: Annotated[str | None, typer.Option(help="Background colour for --mode chroma, as R,G,B (0-255).")] = None,
+    frames: Annotated[int, typer.Option(help="Number of frames T the model sees.")] = 64,
+    start: Annotated[float, typer.Option(help="Start time in seconds.")] = 0.0,
+    span: Annotated[float | None, typer.Option(help="Resample this many seconds into T frames.")] = None,
+    size: Annotated[int, typer.Option(help="Side S of the framed square silhouettes.")] = 256,
+    with_input: Annotated[bool, typer.Option(help="Put the framed input frames beside the silhouettes.")] = False,
+) -> None:
+    """Write the framed silhouettes the model sees for a video (segmentation + shared framing)."""
+    import numpy as np
+
+    from model.silhouette import crop_and_resize, frame
+    from worker.errors import InvalidParameters, NoForeground
+    from worker.video import read_frames, segment
+    from worker.video_out import write_mp4
+
+    if mode not in ("auto", "alpha", "threshold", "chroma"):
+        raise InvalidParameters("bad_mode", f"--mode must be auto, alpha, threshold or chroma, not {mode!r}")
+    if not 1 <= frames <= 4096 or not 16 <= size <= 1024:
+        raise InvalidParameters("out_of_range", "--frames must be in 1..4096 and --size in 16..1024")
+    chroma_rgb = _parse_rgb(chroma) if chroma is not None else None
+    if mode == "chroma" and chroma_rgb is None:
+        raise InvalidParameters("missing_chroma", "--mode chroma needs --chroma R,G,B")
+    clip = read_frames(_existing_file(video), num_frames=frames, start_s=start, span_s=span)
+    seg = segment(clip, mode=mode, chroma_rgb=chroma_rgb)
+    try:
+        framed = frame(seg.masks, size)
+    except ValueError as exc:
+        raise NoForeground("empty", f"no subject found in the video: {exc}") from None
+    picture = framed.masks
+    if with_input:
+        grey = clip.rgb.astype(np.float32).mean(axis=-1) / 255.0
+        picture = np.concatenate([crop_and_resize(grey, framed.box, size), picture], axis=2)
+    write_mp4(out, picture, clip.fps or 30.0)
+    x0, y0, side = framed.box
+    typer.echo(
+        f"{video}: {len(clip.times)} frames ({clip.times[0]:.3f}-{clip.times[-1]:.3f} s at {clip.fps:.3g} fps), "
+        f"{clip.rgb.shape[2]}x{clip.rgb.shape[1]}, segmentation {seg.method}"
+    )
+    typer.echo(f"  framing box x0={x0:.1f} y0={y0:.1f} side={side:.1f} px -> {size}x{size}")
+    typer.echo(f"  mean subject area {float(np.mean(seg.area)):.1%} of the frame")
+    for w in [*clip.warnings, *seg.warnings]:
+        typer.echo(f"  warning: {w}")
+    if clip.short:
+        typer.echo(f"  warning: the video has only {len(clip.times)} of the {frames} frames asked for")
+    typer.echo(f"wrote {out}")
+
+
+def _parse_rgb(text: str) -> tuple[int, int, int]:
+    from worker.errors import InvalidParameters
+
+    try:
+        r, g, b = (int(x) for x in text.split(","))
+    except ValueError:
+        raise InvalidParameters("bad_chroma", f"--chroma must be R,G,B with integers 0-255, not {text!r}") from None
+    if not all(0 <= c <= 255 for c in (r, g, b)):
+        raise InvalidParameters("bad_chroma", "--chroma components must be in 0..255")
+    return r, g, b
+
+
 def _fmt(v: Any) -> str:
     return "(" + ", ".join(f"{x:.4g}" for x in v) + ")"
 

@@ -14,6 +14,8 @@ from worker.cli import EXIT_USER_ERROR, app
 
 BAD = ROOT / "tests" / "data" / "bad"
 MESH_CASES = json.loads((BAD / "mesh_cases.json").read_text())
+VIDEO_CASES = json.loads((BAD / "video_cases.json").read_text())
+GOOD_VIDEO = ROOT / "tests" / "data" / "video"
 runner = CliRunner()
 
 
@@ -53,3 +55,41 @@ def test_real_process_exit_status_and_no_traceback() -> None:
 def test_missing_file() -> None:
     result = runner.invoke(app, ["inspect", "does-not-exist.glb"])
     assert result.exit_code == EXIT_USER_ERROR and "no_such_file" in result.output
+
+
+@pytest.mark.parametrize("name", sorted(VIDEO_CASES))
+def test_silhouettes_bad_video(name: str, tmp_path) -> None:
+    expected = VIDEO_CASES[name]
+    result = runner.invoke(app, ["silhouettes", str(BAD / name), "-o", str(tmp_path / "s.mp4")])
+    assert result.exit_code == EXIT_USER_ERROR, result.output
+    assert f"error[{expected['code']}/{expected['reason']}]" in result.output
+    assert "Traceback" not in result.output
+    assert not (tmp_path / "s.mp4").exists()
+
+
+@pytest.mark.parametrize("clip", ["square_alpha_vp9.webm", "square.gif", "square_24fps.mp4"])
+def test_silhouettes_good_video(clip: str, tmp_path) -> None:
+    import av
+    import numpy as np
+
+    out = tmp_path / "s.mp4"
+    result = runner.invoke(app, ["silhouettes", str(GOOD_VIDEO / clip), "-o", str(out), "--size", "64"])
+    assert result.exit_code == 0, result.output
+    with av.open(str(out)) as c:
+        frames = [f.to_ndarray(format="gray") for f in c.decode(video=0)]
+    assert frames and frames[0].shape == (64, 64)
+    # Framing centres the union of the subject over all frames: its bounding box is symmetric.
+    ys, xs = (np.max(frames, axis=0) > 127).nonzero()
+    assert abs((xs.min() + xs.max()) / 2 - 31.5) < 3 and abs((ys.min() + ys.max()) / 2 - 31.5) < 3
+
+
+def test_silhouettes_parameter_errors(tmp_path) -> None:
+    video = str(GOOD_VIDEO / "square_24fps.mp4")
+    for args, reason in [
+        (["--mode", "magic"], "bad_mode"),
+        (["--mode", "chroma"], "missing_chroma"),
+        (["--mode", "chroma", "--chroma", "red"], "bad_chroma"),
+        (["--frames", "0"], "out_of_range"),
+    ]:
+        result = runner.invoke(app, ["silhouettes", video, "-o", str(tmp_path / "s.mp4"), *args])
+        assert result.exit_code == EXIT_USER_ERROR and f"/{reason}]" in result.output, result.output
