@@ -7,6 +7,7 @@ checkpoints load strictly. Shapes: B batch, N vertices, K tokens, D model width,
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -160,6 +161,36 @@ class NeighbourGraph:
         return self.index is not None
 
 
+def _listed_attention(
+    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, index: torch.Tensor, log_w: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Attention of each row over its listed keys only, as CSR sparse ops (one mesh).
+
+    q, k, v: (N, C) float32; index: (N, k) with −1 padding; log_w: (N, k) additive biases.
+    Returns (output (N, C), per-row log-sum-exp (N,), −inf for rows without keys).
+    """
+    n, c = q.shape
+    valid = index >= 0
+    counts = valid.sum(-1)
+    rows = torch.repeat_interleave(torch.arange(n, device=q.device), counts)
+    cols = index[valid]
+    crow = torch.zeros(n + 1, dtype=torch.long, device=q.device)
+    crow[1:] = torch.cumsum(counts, 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
+        pattern = torch.sparse_csr_tensor(crow, cols, torch.zeros(cols.numel(), device=q.device), (n, n))
+        scores = torch.sparse.sampled_addmm(pattern, q, k.T, beta=0.0, alpha=1.0 / math.sqrt(c)).values()
+        s = scores + log_w[valid]  # (nnz,)
+        row_max = torch.full((n,), float("-inf"), device=q.device).scatter_reduce(
+            0, rows, s.detach(), "amax", include_self=True
+        )  # the shift cancels in the softmax, so no gradient is lost by detaching it
+        e = torch.exp(s - row_max[rows])
+        den = torch.zeros(n, device=q.device).index_add(0, rows, e)
+        probs = torch.sparse_csr_tensor(crow, cols, e / den[rows], (n, n))
+        out = probs @ v
+    return out, row_max + torch.log(den)
+
+
 def sparse_neighbour_attention(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -173,48 +204,38 @@ def sparse_neighbour_attention(
 ) -> torch.Tensor:
     """Single-head attention of each vertex over its neighbour list, bias ``ln(w + 1e-9)``.
 
-    q, k, v: (B, N, C); index, weight: (B, N, k), index −1 where padded -> (B, N, C).
-    ``background=False``: keys outside the list get no weight (the masked form; memory O(N·k)); a row
-    with no neighbour at all gives 0. ``background=True``: the release's semantics, where every key
-    outside the list (the vertex itself included) keeps the bias ``ln 1e-9``; computed exactly as
-    Σ_list e^s·w·v + 1e-9·Σ_all e^s·v over the matching normaliser, in O(N·k) memory (the all-keys
-    part streams over query chunks in O(N²) time). ``key_mask`` (B, N) excludes keys from that part.
+    q, k, v: (B, N, C); index, weight: (B, N, k), index −1 where padded -> (B, N, C), float32.
+    ``background=False``: keys outside the list get no weight (the masked form); a row without any
+    neighbour gives 0. Memory O(N·k), time O(N·k·C) (sparse CSR kernels, autograd supported).
+    ``background=True``: the release's semantics, where every key outside the list (the vertex itself
+    included) keeps the bias ``ln 1e-9``: computed exactly as the listed part (bias ``ln w``) merged
+    by log-sum-exp with 1e-9 × plain attention over all keys, which streams over query chunks of
+    ``chunk_bytes`` — memory O(N·k + chunk), time O(N²·C). ``key_mask`` (B, N) drops keys from it.
     """
     b, n, c = q.shape
-    kk = index.shape[-1]
-    scale = 1.0 / math.sqrt(c)
-    per_row = max(1, (2 * kk * c + 4 * kk + (3 * n if background else 0)) * q.element_size())
-    rows = max(1, min(n, chunk_bytes // per_row))
-    k_flat = k.reshape(b * n, c)
-    v_flat = v.reshape(b * n, c)
-    offs = (torch.arange(b, device=q.device) * n)[:, None, None]
-    log_eps = math.log(HOP_BIAS_EPS)
-    out = torch.empty_like(q)
-    for r0 in range(0, n, rows):
-        r1 = min(n, r0 + rows)
-        idx = index[:, r0:r1]  # (B, c, k)
-        valid = idx >= 0
-        flat = (idx.clamp_min(0) + offs).reshape(-1)
-        kg = k_flat[flat].view(b, r1 - r0, kk, c)  # (B, c, k, C)
-        vg = v_flat[flat].view(b, r1 - r0, kk, c)
-        qc = q[:, r0:r1]  # (B, c, C)
-        raw = torch.einsum("bqc,bqkc->bqk", qc, kg) * scale  # (B, c, k)
-        w = weight[:, r0:r1].to(raw.dtype)
-        neg = torch.full_like(raw, float("-inf"))
+    q, k, v = q.float(), k.float(), v.float()
+    out = []
+    for i in range(b):
+        w = weight[i].float()
         if not background:
-            s = torch.where(valid, raw + torch.log(w + HOP_BIAS_EPS), neg)
-            p = torch.nan_to_num(torch.softmax(s, dim=-1), nan=0.0)
-            out[:, r0:r1] = torch.einsum("bqk,bqkc->bqc", p, vg)
+            o, _ = _listed_attention(q[i], k[i], v[i], index[i], torch.log(w + HOP_BIAS_EPS))
+            out.append(o)
             continue
-        s_list = torch.where(valid & (w > 0), raw + torch.log(w), neg)  # e^s·w for the listed keys
-        s_full = torch.einsum("bqc,bnc->bqn", qc, k) * scale + log_eps  # 1e-9·e^s for every key
-        if key_mask is not None:
-            s_full = s_full.masked_fill(~key_mask[:, None, :], float("-inf"))
-        m = torch.maximum(s_list.amax(-1, keepdim=True), s_full.amax(-1, keepdim=True))
-        e_list, e_full = torch.exp(s_list - m), torch.exp(s_full - m)
-        num = torch.einsum("bqk,bqkc->bqc", e_list, vg) + torch.einsum("bqn,bnc->bqc", e_full, v)
-        out[:, r0:r1] = num / (e_list.sum(-1, keepdim=True) + e_full.sum(-1, keepdim=True))
-    return out
+        # listed keys carry e^s·w; the 1e-9·e^s share of every key comes from the full part below
+        log_w = torch.where(w > 0, torch.log(w.clamp_min(1e-30)), float("-inf"))
+        o_list, lse_list = _listed_attention(q[i], k[i], v[i], index[i], log_w)
+        rows = max(1, min(n, chunk_bytes // max(1, 3 * n * 4)))
+        o_full = torch.empty_like(o_list)
+        lse_full = torch.empty(n, device=q.device)
+        for r0 in range(0, n, rows):
+            sc = (q[i, r0 : r0 + rows] @ k[i].T) / math.sqrt(c)  # (rows, N)
+            if key_mask is not None:
+                sc = sc.masked_fill(~key_mask[i][None, :], float("-inf"))
+            lse_full[r0 : r0 + rows] = torch.logsumexp(sc, dim=-1)
+            o_full[r0 : r0 + rows] = torch.softmax(sc, dim=-1) @ v[i]
+        mix = torch.softmax(torch.stack([lse_list, lse_full + math.log(HOP_BIAS_EPS)], -1), dim=-1)  # (N, 2)
+        out.append(mix[:, :1] * torch.nan_to_num(o_list) + mix[:, 1:] * o_full)
+    return torch.stack(out)
 
 
 class NeighbourAttention(PreNormAttention):
