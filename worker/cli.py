@@ -27,7 +27,6 @@ app = typer.Typer(
 )
 
 
-
 @app.callback()
 def _root() -> None:
     """R-DMesh: animate a static 3D mesh to follow a video."""
@@ -181,6 +180,17 @@ def _parse_rgb(text: str) -> tuple[int, int, int]:
     if not all(0 <= c <= 255 for c in (r, g, b)):
         raise InvalidParameters("bad_chroma", "--chroma components must be in 0..255")
     return r, g, b
+
+
+# ---------------------------------------------------------------------- animate / eval
+def _register_job_commands() -> None:
+    from worker.cli_animate import animate, evaluate
+
+    app.command("animate")(user_errors(animate))
+    app.command("eval")(user_errors(evaluate))
+
+
+_register_job_commands()
 
 
 def _fmt(v: Any) -> str:
