@@ -114,6 +114,9 @@ class ModelConfig:
     image_size: int = 256  # S: silhouette / video frame side
     framing: Literal["union_box", "official"] = "official"
     video_encoder: Literal["wan", "silhouette"] = "wan"
+    # bf16 autocast for the DiT calls of the sampler (CPU AMX). The VAE stays float32: FPS on bf16
+    # embeddings picks other tokens, and a bf16 decode costs ~1e-3 in vertex positions for little time.
+    dit_autocast_bf16: bool = False
 
     @property
     def T(self) -> int:  # noqa: N802 - the paper's symbol
@@ -225,6 +228,7 @@ def small() -> ModelConfig:
         image_size=128,
         framing="union_box",
         video_encoder="silhouette",
+        dit_autocast_bf16=True,
     )
 
 

@@ -152,9 +152,6 @@ class VideoContext:
 
     kv: list[tuple[torch.Tensor, torch.Tensor]]  # per block: (B, H, L, W/H) keys and values
 
-    def repeat(self, n: int) -> VideoContext:
-        return VideoContext([(k.repeat(n, 1, 1, 1), v.repeat(n, 1, 1, 1)) for k, v in self.kv])
-
     @staticmethod
     def cat(parts: list[VideoContext]) -> VideoContext:
         """Concatenate contexts on the batch axis (e.g. conditional then null for CFG)."""

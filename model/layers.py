@@ -176,7 +176,7 @@ def _listed_attention(
     cols = index[valid]
     crow = torch.zeros(n + 1, dtype=torch.long, device=q.device)
     crow[1:] = torch.cumsum(counts, 0)
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), torch.autocast(q.device.type, enabled=False):  # no bf16 sparse kernels
         warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
         pattern = torch.sparse_csr_tensor(crow, cols, torch.zeros(cols.numel(), device=q.device), (n, n))
         scores = torch.sparse.sampled_addmm(pattern, q, k.T, beta=0.0, alpha=1.0 / math.sqrt(c)).values()
@@ -404,3 +404,17 @@ class TriflowBlock(nn.ModuleList):
         else:
             a0, a1, a2 = attn(t0, xk, v1, v2, v3, key_mask)
         return ffn(t0 + a0, t1 + a1, t2 + a2)
+
+    def forward_geometry(self, t0, xk, v1, key_mask=None):
+        """Stream 0 alone of a cross-attention block: t0 (B, K, D), xk = v1 (B, N, D) -> (B, K, D).
+
+        Equal to the first output of :meth:`forward`: the map comes from (q, k) and stream 0's value
+        and FFN never see the other two streams.
+        """
+        blk, ffn = self[0], self[1]
+        a = blk.attn
+        q = split_heads(a.to_q(blk.norm_q(t0)), a.heads)
+        k = split_heads(a.to_k(blk.norm_k(xk)), a.heads)
+        v = split_heads(a.to_v1(blk.norm_v1(v1)), a.heads)
+        t0 = t0 + a.to_out1(merge_heads(attention(q, k, v, key_mask=key_mask)))
+        return t0 + ffn.ffn.ffn1(ffn.norm1(t0))

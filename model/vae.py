@@ -29,9 +29,6 @@ from model.layers import (
     PreNormAttention,
     TrajEmbed,
     TriflowBlock,
-    attention,
-    merge_heads,
-    split_heads,
 )
 
 LOGVAR_MIN, LOGVAR_MAX = -30.0, 20.0
@@ -233,20 +230,9 @@ class RDMeshVAE(nn.Module):
         _, e0 = self.embed_condition(cond, graph, valid_mask)
         idx, _ = self.select_tokens(e0, valid_mask, k, fps_u, generator)
         key_mask = valid_mask if self.cfg.mask_padding else None
-        t0 = e0.gather(1, idx[..., None].expand(-1, -1, e0.shape[-1]))
+        t0 = e0.gather(1, idx[..., None].expand(-1, -1, e0.shape[-1]))  # (B, K, D)
         for block in self.enc_blocks:
-            attn, ffn = block[0], block[1]
-            q = attn.norm_q(t0)
-            kx = attn.norm_k(e0)
-            a = attn.attn
-            o = attention(
-                split_heads(a.to_q(q), a.heads),
-                split_heads(a.to_k(kx), a.heads),
-                split_heads(a.to_v1(attn.norm_v1(e0)), a.heads),
-                key_mask=key_mask,
-            )
-            t0 = t0 + a.to_out1(merge_heads(o))
-            t0 = t0 + ffn.ffn.ffn1(ffn.norm1(t0))
+            t0 = block.forward_geometry(t0, e0, e0, key_mask)
         return self.mean_fc_x0(t0), e0, idx
 
     # ------------------------------------------------------------------ decoder
@@ -328,18 +314,18 @@ def build_graph(
     """Multi-hop graph of a padded batch for ``mode`` (``dense`` or a sparse mode).
 
     faces: (B, F, 3) padded with −1 rows, or a list of per-mesh (F_i, 3); valid_length: (B,).
+    Dense: the release's (B, N, N) hop matrix; sparse modes: padded neighbour lists (B, N, k).
     """
     lengths = [int(x) for x in (valid_length.tolist() if torch.is_tensor(valid_length) else valid_length)]
     if torch.is_tensor(faces):
         per_mesh = [f[(f >= 0).all(-1)].numpy() for f in faces]
     else:
         per_mesh = [np.asarray(f) for f in faces]
-    if mode == "dense":
-        padded = dmesh.pad_faces(per_mesh)
-        adj = dmesh.adjacency_dense(padded, n_vertices, torch.tensor(lengths))
-        return NeighbourGraph(dense=dmesh.hop_matrix_dense(adj, num_hops, alpha))
     lists = [dmesh.neighbour_lists(f, n, num_hops, alpha) for f, n in zip(per_mesh, lengths, strict=True)]
     index, weight = dmesh.pad_neighbour_lists(lists, n_max=n_vertices)
+    if mode == "dense":
+        # equal to hop_matrix_dense(adjacency_dense(...)) (tested), without its O(N³) matrix products
+        return NeighbourGraph(dense=dmesh.neighbour_lists_to_dense(index, weight, n_vertices))
     return NeighbourGraph(index=index, weight=weight)
 
 

@@ -62,6 +62,11 @@ class LoadedModel:
     stats: LatentStats | None
     metadata: dict[str, str] = field(default_factory=dict)
 
+    @property
+    def cfg(self) -> ModelConfig:
+        """Alias of :attr:`config`."""
+        return self.config
+
 
 def _stored(tensor: torch.Tensor, dtype: torch.dtype, is_buffer: bool) -> torch.Tensor:
     t = tensor.detach().to("cpu")
