@@ -123,8 +123,9 @@ def replace_nonpositive(
     idx's device — the release's single call — when not given). So the first pick (always 0) and
     the unfilled slots become random vertices.
     """
-    if u is None:
-        u = torch.rand(idx.shape, generator=generator, device=idx.device)
+    if u is None:  # with a generator, draw on its device (the release draws on idx's device)
+        device = idx.device if generator is None else generator.device
+        u = torch.rand(idx.shape, generator=generator, device=device)
     rand_idx = (u * lengths.reshape(-1, 1).to(u.device)).long()
     return torch.where(idx <= 0, rand_idx.to(idx.device), idx)
 

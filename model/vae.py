@@ -148,7 +148,7 @@ class RDMeshVAE(nn.Module):
             idx = fill_unfilled_cyclic(idx_raw, lengths)
         return idx, idx_raw
 
-    def _encode_tokens(self, e0, e1, et, idx, valid_mask, streams: int = 3):
+    def _encode_tokens(self, e0, e1, et, idx, valid_mask):
         """Gather K tokens and run the encoder blocks; returns token streams (B, K, D) each."""
 
         def gather(x):

@@ -335,3 +335,34 @@ def test_sampler_bf16_autocast_close_to_fp32():
     ).samples
     rel = (a - b).norm() / a.norm()
     assert 0 < rel < 0.02, float(rel)
+
+
+def test_seeded_generators_are_deterministic_and_context_path_equal():
+    dit = perturb(RDMeshDiT(fixture().dit), seed=3)
+    x0, vid = torch.randn(1, 16, 8), torch.randn(1, 4, 3072)
+
+    def run(seed):
+        return flow.sample(
+            dit,
+            x0,
+            vid,
+            steps=3,
+            method="euler",
+            guidance_scale=1.5,
+            generator=torch.Generator().manual_seed(seed),
+        ).samples
+
+    assert torch.equal(run(5), run(5)) and not torch.equal(run(5), run(6))
+    noise = torch.randn(1, 16, 20)
+    with torch.no_grad():
+        cond_ctx, null_ctx = dit.video_context(vid), dit.video_context(torch.zeros_like(vid))
+    a = flow.sample(dit, x0, vid, steps=3, noise=noise).samples
+    b = flow.sample(dit, x0, cond_ctx, null_video=null_ctx, steps=3, noise=noise).samples
+    torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)
+    vae = perturb(RDMeshVAE(fixture().vae), seed=4)  # the release's random FPS start, seeded
+    pts = grid_vertices(8, 10)[None]
+    mask = torch.ones(1, 80, dtype=torch.bool)
+    with torch.no_grad():
+        i1 = vae.encode_geometry(pts, mask, None, 32, generator=torch.Generator().manual_seed(1))[2]
+        i2 = vae.encode_geometry(pts, mask, None, 32, generator=torch.Generator().manual_seed(1))[2]
+    assert torch.equal(i1, i2) and i1[0, 0] != 0  # slot 0 (always vertex 0) was replaced at random
