@@ -263,14 +263,14 @@ class NeighbourAttention(PreNormAttention):
         """e: (B, N, D) -> (B, N, D), residual included.
 
         ``mode``: ``dense`` uses ``graph.dense`` (B, N, N) as the release does (every key biased, none
-        excluded; with ``valid_mask`` padded keys are excluded, except a vertex's own key);
-        ``sparse`` attends over ``graph.index`` only; ``sparse_official`` gives the dense result
-        from neighbour lists.
+        excluded; with ``valid_mask`` padded keys are excluded, except a vertex's own key), or, when
+        the graph holds only neighbour lists, ``sparse_official``, which gives the dense result from
+        the lists; ``sparse`` attends over ``graph.index`` only.
         """
         q, k, v = self.project(e, e, e)  # (B, N, 2D) each
+        if mode == "dense" and graph.dense is None:
+            mode = "sparse_official"  # the same numbers from neighbour lists, O(N·k) memory
         if mode == "dense":
-            if graph.dense is None:
-                raise ValueError("dense neighbour attention needs graph.dense")
             bias = torch.log(graph.dense.to(q.dtype) + HOP_BIAS_EPS)  # (B, N, N)
             if valid_mask is not None:
                 n = e.shape[1]

@@ -310,11 +310,14 @@ def build_graph(
     mode: str,
     num_hops: int,
     alpha: float,
+    dense_limit: int = 8192,
 ) -> NeighbourGraph:
     """Multi-hop graph of a padded batch for ``mode`` (``dense`` or a sparse mode).
 
     faces: (B, F, 3) padded with −1 rows, or a list of per-mesh (F_i, 3); valid_length: (B,).
-    Dense: the release's (B, N, N) hop matrix; sparse modes: padded neighbour lists (B, N, k).
+    Dense: the release's (B, N, N) hop matrix, or past ``dense_limit`` vertices the neighbour lists
+    (the dense mode then computes the same numbers from them in O(N·k) memory); sparse modes:
+    padded neighbour lists (B, N, k).
     """
     lengths = [int(x) for x in (valid_length.tolist() if torch.is_tensor(valid_length) else valid_length)]
     if torch.is_tensor(faces):
@@ -323,7 +326,7 @@ def build_graph(
         per_mesh = [np.asarray(f) for f in faces]
     lists = [dmesh.neighbour_lists(f, n, num_hops, alpha) for f, n in zip(per_mesh, lengths, strict=True)]
     index, weight = dmesh.pad_neighbour_lists(lists, n_max=n_vertices)
-    if mode == "dense":
+    if mode == "dense" and n_vertices <= dense_limit:
         # equal to hop_matrix_dense(adjacency_dense(...)) (tested), without its O(N³) matrix products
         return NeighbourGraph(dense=dmesh.neighbour_lists_to_dense(index, weight, n_vertices))
     return NeighbourGraph(index=index, weight=weight)

@@ -110,6 +110,11 @@ def test_neighbour_layer_modes_agree_on_fixture_mesh():
         ref_masked = e + layer.fn.to_out(dense_listed_reference(q, k, v, index, weight, n))
     torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(c, ref_masked, atol=1e-5, rtol=1e-4)
+    lists_only = NeighbourGraph(index=index, weight=weight)  # dense mode falls back to the exact lists form
+    with torch.no_grad():
+        torch.testing.assert_close(layer(e, lists_only, mode="dense"), a, atol=1e-5, rtol=1e-4)
+    big = build_graph([faces], n, [n], "dense", 4, 0.5, dense_limit=100)
+    assert big.dense is None and torch.equal(big.index, index)
 
 
 def test_sparse_attention_gradients_match_dense_form():
