@@ -1,0 +1,224 @@
+"""DiT training, together with the built-in silhouette encoder, on latents of a frozen VAE.
+
+Rectified-flow loss on the rescaled jump and trajectory channels (x0 clean and given), the video
+condition dropped (zero tokens, the sampler's null) with p = 0.1 for classifier-free guidance, the
+network fed the warped time it is sampled at (consistent with the sampler's grid). AdamW with
+warm-up and cosine decay; validation every K steps: the flow loss at fixed noise and times, and the
+generation EucD of a few held-out clips through the whole sampler. Resumable like the VAE stage:
+``dit_last.pt``, ``dit_best.pt`` (lowest validation generation EucD), ``dit_log.jsonl``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from model import flow
+from model.config import ModelConfig
+from model.dit import RDMeshDiT
+from model.flow import LatentStats
+from model.train.checkpoint import JSONLLogger, load_checkpoint, save_checkpoint
+from model.train.data import PreparedClip, collate
+from model.train.generate import generate
+from model.train.metrics import eucd, first_frame_eucd
+from model.train.schedule import warmup_cosine
+from model.train.vae_trainer import autocast
+from model.vae import RDMeshVAE
+from model.video import SilhouetteEncoder, SilhouetteEncoderConfig
+
+
+@dataclass(frozen=True)
+class DiTTrainConfig:
+    """Hyper-parameters of :func:`train_dit`."""
+
+    steps: int = 4000
+    batch_size: int = 16
+    lr: float = 3e-4
+    min_lr_ratio: float = 0.05
+    warmup: int = 200
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    p_drop_video: float = 0.1
+    val_every: int = 250
+    val_gen_clips: int = 16
+    ckpt_every: int = 50
+    bf16: bool = False
+    seed: int = 0
+    max_minutes: float | None = None
+
+
+def dit_step_loss(
+    dit: RDMeshDiT,
+    encoder: SilhouetteEncoder,
+    cfg: ModelConfig,
+    x_start: torch.Tensor,
+    pooled: torch.Tensor,
+    tc: DiTTrainConfig,
+    generator: torch.Generator | None = None,
+    noise: torch.Tensor | None = None,
+    u: torch.Tensor | None = None,
+    drop: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
+    """x_start: (B, K, C) rescaled latents, pooled: (B, T, s, s) -> batch-mean flow losses."""
+    b = x_start.shape[0]
+    if drop is None:
+        drop = torch.rand(b, generator=generator) < tc.p_drop_video
+    if noise is None:
+        noise = torch.randn(x_start.shape, generator=generator)
+    if u is None:
+        u = torch.rand(b, generator=generator)
+    with autocast(tc.bf16):
+        tokens = encoder.forward_pooled(pooled)
+        out = flow.rf_training_loss(
+            lambda x, t, v: dit(x, t, v).float(),
+            x_start,
+            tokens,
+            cfg.vae.latent_dim,
+            cfg.vae.latent_dim_x1,
+            noise=noise,
+            u=u,
+            drop_video=drop,
+            warped_time_input=True,
+        )
+    return {k: v.float().mean() for k, v in out.items()}
+
+
+@torch.no_grad()
+def validate_dit(
+    cfg: ModelConfig,
+    vae: RDMeshVAE,
+    dit: RDMeshDiT,
+    encoder: SilhouetteEncoder,
+    stats: LatentStats,
+    val_latents: torch.Tensor,
+    val_clips: Sequence[PreparedClip],
+    gen_clips: int,
+    tc: DiTTrainConfig,
+) -> dict[str, float]:
+    """Flow loss at fixed noise / times over the validation latents and generation EucD of a few clips."""
+    dit.eval()
+    encoder.eval()
+    g = torch.Generator().manual_seed(1234)
+    losses = []
+    for i in range(0, len(val_clips), tc.batch_size):
+        items = val_clips[i : i + tc.batch_size]
+        x = stats.scale(val_latents[i : i + len(items)])
+        pooled = torch.stack([it.pooled for it in items]).float() / 255.0
+        n = len(items)
+        out = dit_step_loss(
+            dit, encoder, cfg, x, pooled, tc,
+            noise=torch.randn(x.shape, generator=g), u=torch.rand(n, generator=g),
+            drop=torch.zeros(n, dtype=torch.bool),
+        )
+        losses.append(float(out["loss"]) * n)
+    res = {"flow_loss": sum(losses) / max(1, len(val_clips))}
+    if gen_clips > 0:
+        e, f = [], []
+        for i in range(0, min(gen_clips, len(val_clips)), 8):
+            b = collate(val_clips[i : min(i + 8, gen_clips)])
+            pred = generate(cfg, vae, dit, encoder, stats, b.cond, b.valid_mask, b.graph,
+                            encoder.forward_pooled(b.pooled), seed=0)
+            e.append(eucd(pred, b.seq, b.cond, b.valid_mask))
+            f.append(first_frame_eucd(pred, b.seq, b.cond, b.valid_mask))
+        res["gen_eucd"] = float(torch.cat(e).mean())
+        res["gen_first_frame_eucd"] = float(torch.cat(f).mean())
+    dit.train()
+    encoder.train()
+    return res
+
+
+def train_dit(
+    cfg: ModelConfig,
+    enc_cfg: SilhouetteEncoderConfig,
+    vae: RDMeshVAE,
+    stats: LatentStats,
+    train_latents: torch.Tensor,
+    train: Sequence[PreparedClip],
+    val_latents: torch.Tensor,
+    val: Sequence[PreparedClip],
+    run_dir: str | Path,
+    tc: DiTTrainConfig = DiTTrainConfig(),
+    progress: bool = True,
+) -> tuple[RDMeshDiT, SilhouetteEncoder]:
+    """Train (or resume) the DiT and the silhouette encoder in ``run_dir``; returns the best pair."""
+    torch.manual_seed(tc.seed)
+    run = Path(run_dir)
+    last, best = run / "dit_last.pt", run / "dit_best.pt"
+    log = JSONLLogger(run / "dit_log.jsonl")
+    vae.eval().requires_grad_(False)
+    dit, encoder = RDMeshDiT(cfg.dit), SilhouetteEncoder(enc_cfg)
+    params = list(dit.parameters()) + list(encoder.parameters())
+    opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
+    gen = torch.Generator().manual_seed(tc.seed)
+    step, best_score, elapsed = 0, float("inf"), 0.0
+    if last.is_file():
+        st = load_checkpoint(last)
+        dit.load_state_dict(st["dit"])
+        encoder.load_state_dict(st["encoder"])
+        opt.load_state_dict(st["optim"])
+        gen.set_state(st["generator"])
+        step, best_score, elapsed = st["step"], st["best_score"], st["elapsed_s"]
+        log.log("resume", step=step)
+    else:
+        log.log("start", config=cfg.to_dict(), encoder=dataclasses.asdict(enc_cfg),
+                train=dataclasses.asdict(tc), n_train=len(train), n_val=len(val))
+    x_train = stats.scale(train_latents)
+
+    def state() -> dict:
+        return {"dit": dit.state_dict(), "encoder": encoder.state_dict(), "optim": opt.state_dict(),
+                "generator": gen.get_state(), "step": step, "best_score": best_score,
+                "elapsed_s": elapsed, "config": cfg.to_json(), "encoder_config": enc_cfg.to_json()}
+
+    t_call = time.perf_counter()
+    t_mark = t_call
+    bar = tqdm(total=tc.steps, initial=step, desc="dit", disable=not progress, dynamic_ncols=True)
+    dit.train()
+    encoder.train()
+    try:
+        while step < tc.steps:
+            if tc.max_minutes is not None and time.perf_counter() - t_call > 60 * tc.max_minutes:
+                log.log("time_limit", step=step)
+                break
+            lr = warmup_cosine(step, tc.steps, tc.warmup, tc.lr, tc.min_lr_ratio)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            idx = torch.randint(len(train), (tc.batch_size,), generator=gen)
+            pooled = torch.stack([train[i].pooled for i in idx.tolist()]).float() / 255.0
+            losses = dit_step_loss(dit, encoder, cfg, x_train[idx], pooled, tc, generator=gen)
+            opt.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)
+            opt.step()
+            step += 1
+            now = time.perf_counter()
+            elapsed += now - t_mark
+            t_mark = now
+            rec = {k: round(float(v.detach()), 6) for k, v in losses.items()}
+            log.log("train", step=step, lr=lr, grad_norm=float(gnorm), elapsed_s=round(elapsed, 1), **rec)
+            bar.update(1)
+            bar.set_postfix(loss=f"{rec['loss']:.4f}")
+            if step % tc.val_every == 0 or step == tc.steps:
+                v = validate_dit(cfg, vae, dit, encoder, stats, val_latents, val, tc.val_gen_clips, tc)
+                log.log("val", step=step, elapsed_s=round(elapsed, 1), **v)
+                score = v.get("gen_eucd", v["flow_loss"])
+                if score < best_score:
+                    best_score = score
+                    save_checkpoint(best, {"dit": dit.state_dict(), "encoder": encoder.state_dict(),
+                                           "step": step, "val": v})
+                t_mark = time.perf_counter()
+            if step % tc.ckpt_every == 0:
+                save_checkpoint(last, state())
+    finally:
+        save_checkpoint(last, state())
+        bar.close()
+    if best.is_file():
+        st = load_checkpoint(best)
+        dit.load_state_dict(st["dit"])
+        encoder.load_state_dict(st["encoder"])
+    return dit.eval(), encoder.eval()

@@ -1,0 +1,63 @@
+"""Held-out evaluation of a bundle (issue 5's acceptance figures), all EucD as :mod:`model.train.metrics`.
+
+* ``vae_recon_eucd``: VAE reconstruction (posterior means) of the ground-truth motion;
+* ``gen_eucd``: generation from the silhouette video (CFG, the preset's sampler and step count);
+* ``gen_first_frame_eucd``: frame 0 of the generation (the pose rectification);
+* ``static_eucd``: the condition mesh repeated, and ``gen_over_static`` the ratio of the two.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import torch
+from tqdm import tqdm
+
+from model.train.bundle import Bundle
+from model.train.data import PreparedClip, collate
+from model.train.generate import generate
+from model.train.metrics import eucd, first_frame_eucd, static_baseline
+from model.train.vae_trainer import reconstruct
+
+
+@torch.no_grad()
+def evaluate_bundle(
+    bundle: Bundle,
+    clips: Sequence[PreparedClip],
+    *,
+    batch_size: int = 8,
+    steps: int | None = None,
+    guidance_scale: float | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict[str, float]:
+    """Mean figures over ``clips`` (and the wall time)."""
+    cfg = bundle.config
+    rec, gen, first, static, first_static = [], [], [], [], []
+    t0 = time.perf_counter()
+    for i in tqdm(range(0, len(clips), batch_size), desc="eval", disable=not progress):
+        b = collate(clips[i : i + batch_size])
+        m = b.valid_mask
+        rec.append(eucd(reconstruct(bundle.vae, cfg, b), b.seq, b.cond, m))
+        tokens = bundle.video_encoder.forward_pooled(b.pooled)
+        pred = generate(cfg, bundle.vae, bundle.dit, bundle.video_encoder, bundle.stats, b.cond, m, b.graph,
+                        tokens, steps=steps, guidance_scale=guidance_scale, seed=seed + i)
+        gen.append(eucd(pred, b.seq, b.cond, m))
+        first.append(first_frame_eucd(pred, b.seq, b.cond, m))
+        stat = static_baseline(b.cond, cfg.T)
+        static.append(eucd(stat, b.seq, b.cond, m))
+        first_static.append(first_frame_eucd(stat, b.seq, b.cond, m))
+    cat = {k: torch.cat(v) for k, v in
+           dict(rec=rec, gen=gen, first=first, static=static, first_static=first_static).items()}
+    res = {
+        "clips": len(clips),
+        "vae_recon_eucd": float(cat["rec"].mean()),
+        "gen_eucd": float(cat["gen"].mean()),
+        "gen_first_frame_eucd": float(cat["first"].mean()),
+        "static_eucd": float(cat["static"].mean()),
+        "static_first_frame_eucd": float(cat["first_static"].mean()),
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+    res["gen_over_static"] = res["gen_eucd"] / max(res["static_eucd"], 1e-12)
+    return res

@@ -1,0 +1,56 @@
+"""Generate motion for prepared clips with a trained model: the inference path of training and eval.
+
+geometry encode (x0) -> video tokens -> CFG rectified-flow sample of [x1 | xt] -> unscale -> decode.
+Everything runs in the normalised space of :func:`model.train.data.prepare_clip`.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from model import flow
+from model.config import ModelConfig
+from model.dit import RDMeshDiT
+from model.flow import LatentStats
+from model.layers import NeighbourGraph
+from model.vae import RDMeshVAE
+from model.video import SilhouetteEncoder
+
+
+@torch.no_grad()
+def generate(
+    cfg: ModelConfig,
+    vae: RDMeshVAE,
+    dit: RDMeshDiT,
+    encoder: SilhouetteEncoder,
+    stats: LatentStats,
+    cond: torch.Tensor,
+    valid_mask: torch.Tensor,
+    graph: NeighbourGraph,
+    video_tokens: torch.Tensor,
+    *,
+    steps: int | None = None,
+    guidance_scale: float | None = None,
+    method: str | None = None,
+    seed: int = 0,
+) -> torch.Tensor:
+    """cond: (B, N, 3) normalised condition meshes, video_tokens: (B, L, V) from ``encoder`` ->
+    generated sequences (B, T, N, 3) in the normalised space. Deterministic for a fixed ``seed``."""
+    s = cfg.sampler
+    k = cfg.num_tokens(int(valid_mask.sum(-1).max()))
+    x0_raw, e0, _ = vae.encode_geometry(cond, valid_mask, graph, k)
+    x0 = (x0_raw - stats.f0_mean) / stats.f0_std  # (B, K, L) rescaled geometry latent
+    gen = torch.Generator().manual_seed(seed)
+    noise = torch.randn((cond.shape[0], k, dit.cfg.output_channels), generator=gen)
+    res = flow.sample(
+        dit,
+        x0,
+        video_tokens,
+        steps=steps or s.steps,
+        guidance_scale=s.guidance_scale if guidance_scale is None else guidance_scale,
+        method=method or s.method,
+        noise=noise,
+    )
+    latent = stats.unscale(res.samples)  # (B, K, C) raw latent
+    latent = torch.cat([x0_raw, latent[..., x0_raw.shape[-1] :]], dim=-1)
+    return vae.decode(latent, cond, e0).recon

@@ -1,0 +1,79 @@
+"""Where training clips come from, and a cache of prepared clips per run.
+
+A data spec is either ``toy`` / ``toy:SEED`` (the toy tubes of :func:`model.train.data.toy_clip`, for
+smoke runs and tests) or a directory written by ``rdmesh data generate`` (the synthetic data
+engine's shards, read through :mod:`model.data`). ``split`` is ``train`` or ``val``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from model.config import ModelConfig
+from model.train.data import Clip, PreparedClip, prepare_clip, toy_clip
+
+TOY_VAL_OFFSET = 1_000_000  # toy validation seeds never meet training seeds
+
+
+def iter_clips(spec: str, split: str, limit: int | None = None) -> Iterator[Clip]:
+    """Clips of ``split`` from a data spec (at most ``limit``)."""
+    if spec == "toy" or spec.startswith("toy:"):
+        base = int(spec.split(":", 1)[1]) if ":" in spec else 0
+        n = 64 if limit is None else limit
+        off = TOY_VAL_OFFSET if split == "val" else 0
+        for i in range(n):
+            yield toy_clip(base + off + i)
+        return
+    yield from _engine_clips(Path(spec), split, limit)
+
+
+def _engine_clips(root: Path, split: str, limit: int | None) -> Iterator[Clip]:
+    """Clips of the synthetic data engine's shards under ``root``."""
+    from model.data.dataset import iter_split_clips  # the data engine (issue 4)
+
+    for i, c in enumerate(iter_split_clips(root, split)):
+        if limit is not None and i >= limit:
+            return
+        yield Clip(cond=np.asarray(c["cond"]), seq=np.asarray(c["seq"]), faces=np.asarray(c["faces"]),
+                   silhouettes=np.asarray(c["silhouettes"]), name=str(c.get("name", i)))
+
+
+def _pack(items: list[PreparedClip]) -> dict:
+    return {
+        "pc": [it.pc for it in items],
+        "faces": [torch.from_numpy(it.faces) for it in items],
+        "nbr_index": [it.nbr_index for it in items],
+        "nbr_weight": [it.nbr_weight for it in items],
+        "pooled": [it.pooled for it in items],
+        "names": [it.name for it in items],
+    }
+
+
+def _unpack(d: dict) -> list[PreparedClip]:
+    return [
+        PreparedClip(pc, f.numpy(), i, w, p, n)
+        for pc, f, i, w, p, n in zip(d["pc"], d["faces"], d["nbr_index"], d["nbr_weight"], d["pooled"],
+                                     d["names"], strict=True)
+    ]
+
+
+def prepared_split(
+    spec: str, split: str, cfg: ModelConfig, pool: int, cache_dir: str | Path | None = None,
+    limit: int | None = None, progress: bool = True,
+) -> list[PreparedClip]:
+    """Prepared clips of a split, cached as ``<cache_dir>/prepared_<split>.pt`` (reused when it exists)."""
+    cache = None if cache_dir is None else Path(cache_dir) / f"prepared_{split}.pt"
+    if cache is not None and cache.is_file():
+        items = _unpack(torch.load(str(cache), weights_only=True))
+        return items if limit is None else items[:limit]
+    items = [prepare_clip(c, cfg, pool)
+             for c in tqdm(iter_clips(spec, split, limit), desc=f"prepare {split}", disable=not progress)]
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(_pack(items), str(cache))
+    return items

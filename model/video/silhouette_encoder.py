@@ -1,0 +1,185 @@
+"""The built-in silhouette video encoder of the ``small`` preset: a spatio-temporal patch transformer.
+
+Framed silhouettes (DESIGN.md §3) are area-averaged down by ``pool``, cut into tubelets of
+``tubelet`` frames × ``patch``² pixels, embedded linearly with factorised (time + space) learned
+positions, mixed by a few pre-norm transformer blocks over all tubelets, and projected to the
+DiT's video width. It is trained together with the DiT (issue 5); the DiT's null condition for
+classifier-free guidance is the all-zero token set, applied after this encoder.
+
+Shapes: B batch, T frames, S silhouette side, s = S / pool, Lt = T / tubelet time slots,
+Ls = (s / patch)² spatial slots, L = Lt·Ls tokens, W width, V output (video) width.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from model.config import ModelConfig
+
+#################################################################################
+#                                   Config                                      #
+#################################################################################
+
+
+@dataclass(frozen=True)
+class SilhouetteEncoderConfig:
+    """Dimensions of :class:`SilhouetteEncoder` (stored as JSON beside the weights)."""
+
+    frames: int = 64  # T
+    image_size: int = 128  # S
+    pool: int = 2  # area-average factor before patching
+    patch: int = 16  # spatial patch side on the pooled image
+    tubelet: int = 4  # frames per token
+    width: int = 256
+    depth: int = 2
+    heads: int = 4
+    out_dim: int = 256  # V: the DiT's ``video_dim``
+
+    def __post_init__(self) -> None:
+        if self.image_size % self.pool or (self.image_size // self.pool) % self.patch:
+            raise ValueError("image_size must be divisible by pool · patch")
+        if self.frames % self.tubelet:
+            raise ValueError("frames must be divisible by tubelet")
+        if self.width % self.heads:
+            raise ValueError("width must be divisible by heads")
+
+    @property
+    def pooled_size(self) -> int:
+        """s: side of the pooled silhouettes."""
+        return self.image_size // self.pool
+
+    @property
+    def time_slots(self) -> int:
+        """Lt = T / tubelet."""
+        return self.frames // self.tubelet
+
+    @property
+    def space_slots(self) -> int:
+        """Ls = (s / patch)²."""
+        return (self.pooled_size // self.patch) ** 2
+
+    @property
+    def num_tokens(self) -> int:
+        """L = Lt · Ls."""
+        return self.time_slots * self.space_slots
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, s: str) -> SilhouetteEncoderConfig:
+        return cls(**json.loads(s))
+
+
+def silhouette_encoder_config(cfg: ModelConfig, **overrides) -> SilhouetteEncoderConfig:
+    """The encoder config matching a model preset (T, S and the DiT's video width)."""
+    base = SilhouetteEncoderConfig(frames=cfg.T, image_size=cfg.image_size, out_dim=cfg.dit.video_dim)
+    return dataclasses.replace(base, **overrides)
+
+
+#################################################################################
+#                                   Blocks                                      #
+#################################################################################
+
+
+class EncoderBlock(nn.Module):
+    """Pre-norm transformer block: multi-head self-attention and a GELU MLP, both residual."""
+
+    def __init__(self, width: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.norm1 = nn.LayerNorm(width)
+        self.qkv = nn.Linear(width, 3 * width)
+        self.proj = nn.Linear(width, width)
+        self.norm2 = nn.LayerNorm(width)
+        self.fc1 = nn.Linear(width, 4 * width)
+        self.fc2 = nn.Linear(4 * width, width)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, L, W) -> (B, L, W)."""
+        b, n, w = x.shape
+        qkv = self.qkv(self.norm1(x)).view(b, n, 3, self.heads, w // self.heads)  # (B, L, 3, H, W/H)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4)  # (B, H, L, W/H) each
+        o = F.scaled_dot_product_attention(q, k, v)  # (B, H, L, W/H)
+        x = x + self.proj(o.transpose(1, 2).reshape(b, n, w))
+        return x + self.fc2(F.gelu(self.fc1(self.norm2(x))))
+
+
+#################################################################################
+#                                  Encoder                                      #
+#################################################################################
+
+
+class SilhouetteEncoder(nn.Module):
+    """Spatio-temporal patch transformer: framed silhouettes (B, T, S, S) -> video tokens (B, L, V)."""
+
+    def __init__(self, cfg: SilhouetteEncoderConfig):
+        super().__init__()
+        self.cfg = cfg
+        w = cfg.width
+        self.patch_embed = nn.Linear(cfg.tubelet * cfg.patch * cfg.patch, w)
+        self.pos_time = nn.Parameter(torch.zeros(cfg.time_slots, w))
+        self.pos_space = nn.Parameter(torch.zeros(cfg.space_slots, w))
+        self.blocks = nn.ModuleList([EncoderBlock(w, cfg.heads) for _ in range(cfg.depth)])
+        self.norm_out = nn.LayerNorm(w)
+        self.out_proj = nn.Linear(w, cfg.out_dim)
+        self.initialize_weights()
+
+    def initialize_weights(self) -> None:
+        """Xavier-uniform linears with zero biases (ViT practice); positions N(0, 0.02²). Nothing starts
+        at zero: the DiT's own gates and zero output layer already make the untrained model a no-op, and
+        a zero output here would leave the encoder without gradient at the first steps."""
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                nn.init.zeros_(m.bias)
+        nn.init.normal_(self.pos_time, std=0.02)
+        nn.init.normal_(self.pos_space, std=0.02)
+
+    def pool(self, silhouettes: torch.Tensor) -> torch.Tensor:
+        """Area averaging: (B, T, S, S) in [0, 1] -> (B, T, s, s). Exact, so training may cache it."""
+        s = silhouettes.float()
+        if self.cfg.pool == 1:
+            return s
+        return F.avg_pool2d(s, self.cfg.pool)
+
+    def patchify(self, pooled: torch.Tensor) -> torch.Tensor:
+        """(B, T, s, s) -> tubelets (B, Lt·Ls, tubelet·patch²), time-major."""
+        c = self.cfg
+        b, t, h, w = pooled.shape
+        if (t, h, w) != (c.frames, c.pooled_size, c.pooled_size):
+            raise ValueError(
+                f"expected pooled silhouettes (B, {c.frames}, {c.pooled_size}, {c.pooled_size}), "
+                f"got {tuple(pooled.shape)}"
+            )
+        g = h // c.patch
+        x = pooled.reshape(b, t // c.tubelet, c.tubelet, g, c.patch, g, c.patch)
+        x = x.permute(0, 1, 3, 5, 2, 4, 6)  # (B, Lt, g, g, tubelet, p, p)
+        return x.reshape(b, c.num_tokens, c.tubelet * c.patch * c.patch)
+
+    def forward_pooled(self, pooled: torch.Tensor) -> torch.Tensor:
+        """pooled: (B, T, s, s) -> (B, L, V)."""
+        c = self.cfg
+        x = self.patch_embed(self.patchify(pooled))  # (B, L, W)
+        pos = (self.pos_time[:, None, :] + self.pos_space[None, :, :]).reshape(c.num_tokens, c.width)
+        x = x + pos  # (B, L, W)
+        for blk in self.blocks:
+            x = blk(x)
+        return self.out_proj(self.norm_out(x))  # (B, L, V)
+
+    def forward(self, silhouettes: torch.Tensor) -> torch.Tensor:
+        """silhouettes: (B, T, S, S) framed masks in [0, 1] -> video tokens (B, L, V)."""
+        return self.forward_pooled(self.pool(silhouettes))
+
+
+def SilhouetteEncoder_small() -> SilhouetteEncoder:  # noqa: N802 - preset constructor, DiT style
+    """The encoder of the ``small`` preset: 256 tokens of width 256 from 64 × 128² silhouettes."""
+    from model.config import small
+
+    return SilhouetteEncoder(silhouette_encoder_config(small()))

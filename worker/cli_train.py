@@ -1,0 +1,144 @@
+"""``rdmesh train …``: train the ``small`` model on the synthetic data engine, bundle and evaluate it.
+
+    rdmesh train vae     --data DATA --run runs/small [--steps N --batch B --minutes M --bf16]
+    rdmesh train latents --data DATA --run runs/small
+    rdmesh train dit     --data DATA --run runs/small [--steps N --batch B --minutes M --bf16]
+    rdmesh train bundle  --run runs/small -o model/weights/small.safetensors
+    rdmesh train eval    --data DATA [--weights model/weights/small.safetensors --clips 200]
+
+DATA is a directory written by ``rdmesh data generate`` or ``toy`` (toy tubes, smoke runs). Every
+training command resumes from the run directory's last checkpoint; JSONL logs are written beside.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+train_app = typer.Typer(help="Train, bundle and evaluate the small model.", no_args_is_help=True)
+
+DataOpt = Annotated[str, typer.Option("--data", help="data directory (rdmesh data generate) or 'toy'")]
+RunOpt = Annotated[Path, typer.Option("--run", help="run directory (checkpoints, logs, caches)")]
+NTrain = Annotated[int | None, typer.Option("--train-clips", help="use at most this many training clips")]
+NVal = Annotated[int | None, typer.Option("--val-clips", help="use at most this many validation clips")]
+
+
+def _threads(n: int) -> None:
+    import torch
+
+    torch.set_num_threads(n)
+
+
+@train_app.command("vae")
+def vae_cmd(
+    data: DataOpt,
+    run: RunOpt = Path("runs/small"),
+    steps: int = 3000,
+    batch: int = 4,
+    lr: float = 5e-4,
+    warmup: int = 100,
+    val_every: int = 250,
+    minutes: Annotated[float | None, typer.Option(help="stop after this many minutes (resumable)")] = None,
+    bf16: bool = False,
+    seed: int = 0,
+    threads: int = 2,
+    train_clips: NTrain = None,
+    val_clips: NVal = 32,
+) -> None:
+    """Train (or resume) the VAE."""
+    _threads(threads)
+    from model.train.pipeline import stage_vae
+    from model.train.vae_trainer import VAETrainConfig
+
+    tc = VAETrainConfig(steps=steps, batch_size=batch, lr=lr, warmup=warmup, val_every=val_every,
+                        max_minutes=minutes, bf16=bf16, seed=seed)
+    stage_vae(run, data, tc, train_clips, val_clips)
+
+
+@train_app.command("latents")
+def latents_cmd(data: DataOpt, run: RunOpt = Path("runs/small"), threads: int = 2,
+                train_clips: NTrain = None, val_clips: NVal = 32) -> None:
+    """Extract the latents of both splits with the best VAE and compute their statistics."""
+    _threads(threads)
+    from model.train.pipeline import stage_latents
+
+    typer.echo(f"wrote {stage_latents(run, data, train_clips, val_clips)}")
+
+
+@train_app.command("dit")
+def dit_cmd(
+    data: DataOpt,
+    run: RunOpt = Path("runs/small"),
+    steps: int = 4000,
+    batch: int = 16,
+    lr: float = 3e-4,
+    warmup: int = 200,
+    val_every: int = 250,
+    val_gen_clips: int = 16,
+    minutes: Annotated[float | None, typer.Option(help="stop after this many minutes (resumable)")] = None,
+    bf16: bool = False,
+    seed: int = 0,
+    threads: int = 2,
+    train_clips: NTrain = None,
+    val_clips: NVal = 32,
+) -> None:
+    """Train (or resume) the DiT together with the silhouette video encoder."""
+    _threads(threads)
+    from model.train.dit_trainer import DiTTrainConfig
+    from model.train.pipeline import stage_dit
+
+    tc = DiTTrainConfig(steps=steps, batch_size=batch, lr=lr, warmup=warmup, val_every=val_every,
+                        val_gen_clips=val_gen_clips, max_minutes=minutes, bf16=bf16, seed=seed)
+    stage_dit(run, data, tc, train_clips, val_clips)
+
+
+@train_app.command("bundle")
+def bundle_cmd(
+    run: RunOpt = Path("runs/small"),
+    out: Annotated[Path, typer.Option("-o", "--out")] = Path("model/weights/small.safetensors"),
+    fp16: bool = True,
+) -> None:
+    """Write the run's best networks and statistics into one weights file."""
+    import torch
+
+    from model.train.pipeline import stage_bundle
+
+    p = stage_bundle(run, out, torch.float16 if fp16 else torch.float32)
+    typer.echo(f"wrote {p} ({p.stat().st_size / 1e6:.1f} MB)")
+
+
+@train_app.command("eval")
+def eval_cmd(
+    data: DataOpt,
+    weights: Annotated[Path | None, typer.Option(help="bundle (default: the bundled small model)")] = None,
+    clips: int = 200,
+    split: str = "val",
+    steps: int | None = None,
+    guidance: float | None = None,
+    seed: int = 0,
+    batch: int = 8,
+    threads: int = 2,
+    cache: Annotated[Path | None, typer.Option(help="cache directory for prepared clips")] = None,
+    out: Annotated[Path | None, typer.Option("-o", "--out", help="also write the figures as JSON")] = None,
+) -> None:
+    """The acceptance figures (EucD) of a bundle on held-out clips."""
+    _threads(threads)
+    from model.train.bundle import load_bundle
+    from model.train.evaluate import evaluate_bundle
+    from model.train.sources import prepared_split
+    from model.weights import BUNDLED_SMALL
+
+    bundle = load_bundle(weights or BUNDLED_SMALL)
+    items = prepared_split(data, split, bundle.config, bundle.video_config.pool, cache, clips)
+    res = evaluate_bundle(bundle, items, batch_size=batch, steps=steps, guidance_scale=guidance, seed=seed)
+    res.update({"weights": str(weights or BUNDLED_SMALL), "data": data, "split": split,
+                "steps": steps or bundle.config.sampler.steps,
+                "guidance": bundle.config.sampler.guidance_scale if guidance is None else guidance})
+    text = json.dumps(res, indent=1)
+    typer.echo(text)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text + "\n")
