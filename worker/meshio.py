@@ -334,7 +334,11 @@ def _invertible(m: np.ndarray) -> bool:
 
 
 def _transform(m: np.ndarray, p: np.ndarray) -> np.ndarray:
-    return p @ m[:3, :3].T + m[:3, 3]
+    """Apply the affine 4×4 ``m`` to points (..., 3); one 2-D matmul (a batched 3×3 one is ~10× slower)."""
+    if np.array_equal(m, np.eye(4)):
+        return np.array(p, dtype=np.float64)
+    flat = np.asarray(p, dtype=np.float64).reshape(-1, 3)
+    return (flat @ m[:3, :3].T + m[:3, 3]).reshape(np.shape(p))
 
 
 # ---------------------------------------------------------------------- export

@@ -192,29 +192,31 @@ def animate(
             model_out = runner.animate(
                 proxy.vertices, proxy.faces, sil, steps=params.steps, cfg_scale=params.cfg_scale, seed=params.seed
             )
-            welded = proxy.transfer(model_out.frames, cond)
-            welded_nj = proxy.transfer(model_out.frames_no_jump, cond)
+            view_faces = proxy.faces
+            welded = proxy.transfer(model_out.frames[keep], cond)
+            welded_nj = proxy.transfer(model_out.frames_no_jump[keep], cond)
         else:
             model_out = runner.animate(
                 cond, faces, sil, steps=params.steps, cfg_scale=params.cfg_scale, seed=params.seed
             )
-            welded = model_out.frames
-            welded_nj = model_out.frames_no_jump
-        welded_view = welded  # as seen by the video's camera, for the silhouette comparison
-        welded = (welded - centre) @ rot + centre  # back to the mesh's own frame
-        frames = mesh.unweld(welded)[keep]
-        frames_nj = mesh.unweld((welded_nj - centre) @ rot + centre)[keep]
+            view_faces = faces
+            welded, welded_nj = model_out.frames[keep], model_out.frames_no_jump[keep]
+        # As seen by the video's camera (the proxy's surface when there is one): for IoU and preview.
+        seq_view = model_out.frames[keep]
+        frames = mesh.unweld((welded - centre) @ rot + centre)  # back to the mesh's own frame and vertex order
+        frames_nj = mesh.unweld(((welded_nj - centre) @ rot + centre).astype(np.float32))
+        del welded, welded_nj
         times = clip.times[keep]
 
     with clock.stage("export"):
         stats = export_animated_glb(mesh, frames, times, paths.animation, quantize=params.quantize)
 
-    iou = _silhouette_iou(welded_view[keep], faces, framed.masks[keep], S)
+    iou = _silhouette_iou(seq_view, view_faces, framed.masks[keep], S)
     with clock.stage("preview"):
         if params.preview:
             from worker.preview import write_preview
 
-            write_preview(paths.preview, clip.rgb[keep], framed, welded_view[keep], faces, S, fps=clip.fps or 30.0)
+            write_preview(paths.preview, clip.rgb[keep], framed, seq_view, view_faces, S, fps=clip.fps or 30.0)
 
     with clock.stage("report"):
         report = {

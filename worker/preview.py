@@ -32,10 +32,10 @@ def write_preview(
         [crop_and_resize(rgb[..., c].astype(np.float32) / 255.0, framed.box, panel) for c in range(3)], axis=-1
     )[:T]
     video_sil = _resize(framed.masks[:T], panel)
-    front = render_framed_silhouettes(seq_view, faces, panel).masks
+    front = render_framed_silhouettes(seq_view, faces, panel, oversample=2).masks
     centre = seq_view.reshape(-1, 3).mean(axis=0)
     side_rot = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])  # camera on the subject's left (+X)
-    side = render_framed_silhouettes((seq_view - centre) @ side_rot.T + centre, faces, panel).masks
+    side = render_framed_silhouettes((seq_view - centre) @ side_rot.T + centre, faces, panel, oversample=2).masks
     overlay = np.stack([video_sil, np.minimum(video_sil, front), front], axis=-1)
     grey = lambda m: np.repeat(m[..., None], 3, axis=-1)  # noqa: E731
     frames = np.concatenate([video_crop, grey(video_sil), overlay, grey(side)], axis=2)
