@@ -20,14 +20,16 @@ from model.train.data import Clip, PreparedClip, prepare_clip, toy_clip
 TOY_VAL_OFFSET = 1_000_000  # toy validation seeds never meet training seeds
 
 
-def iter_clips(spec: str, split: str, limit: int | None = None) -> Iterator[Clip]:
-    """Clips of ``split`` from a data spec (at most ``limit``)."""
+def iter_clips(
+    spec: str, split: str, limit: int | None = None, frames: int = 64, image_size: int = 128
+) -> Iterator[Clip]:
+    """Clips of ``split`` from a data spec (at most ``limit``; toy clips of ``frames`` × ``image_size``²)."""
     if spec == "toy" or spec.startswith("toy:"):
         base = int(spec.split(":", 1)[1]) if ":" in spec else 0
         n = 64 if limit is None else limit
         off = TOY_VAL_OFFSET if split == "val" else 0
         for i in range(n):
-            yield toy_clip(base + off + i)
+            yield toy_clip(base + off + i, frames=frames, image_size=image_size)
         return
     yield from _engine_clips(Path(spec), split, limit)
 
@@ -72,7 +74,7 @@ def prepared_split(
         items = _unpack(torch.load(str(cache), weights_only=True))
         return items if limit is None else items[:limit]
     items = [prepare_clip(c, cfg, pool)
-             for c in tqdm(iter_clips(spec, split, limit), desc=f"prepare {split}", disable=not progress)]
+             for c in tqdm(iter_clips(spec, split, limit, cfg.T, cfg.image_size), desc=f"prepare {split}", disable=not progress)]
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
         torch.save(_pack(items), str(cache))

@@ -43,6 +43,7 @@ class VAETrainConfig:
     bf16: bool = False
     seed: int = 0
     max_minutes: float | None = None  # stop (and checkpoint) after this much wall time in this call
+    stop_at_step: int | None = None  # stop (and checkpoint) at this step (an interruption, for tests)
 
 
 def autocast(enabled: bool):
@@ -135,6 +136,8 @@ def train_vae(
         while step < tc.steps:
             if tc.max_minutes is not None and time.perf_counter() - t_call > 60 * tc.max_minutes:
                 log.log("time_limit", step=step)
+                break
+            if tc.stop_at_step is not None and step >= tc.stop_at_step:
                 break
             lr = warmup_cosine(step, tc.steps, tc.warmup, tc.lr, tc.min_lr_ratio)
             for g in opt.param_groups:

@@ -1,0 +1,246 @@
+"""Training (issue 5): EucD, schedule, data preparation, resumable VAE/DiT stages, bundle, eval CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from model.config import small
+from model.train import metrics
+from model.train.bundle import load_bundle, save_bundle
+from model.train.checkpoint import load_checkpoint, read_jsonl
+from model.train.data import collate, prepare_clip, toy_clip
+from model.train.dit_trainer import DiTTrainConfig, train_dit
+from model.train.evaluate import evaluate_bundle
+from model.train.generate import generate
+from model.train.latents import extract_latents, latent_stats
+from model.train.schedule import warmup_cosine
+from model.train.vae_trainer import VAETrainConfig, train_vae
+from model.video import silhouette_encoder_config
+
+T, S = 8, 32
+
+
+def tiny_config():
+    base = small()
+    vae = dataclasses.replace(base.vae, enc_depth=1, dec_depth=1, dim=32, latent_dim=8, latent_dim_x1=4, T=T,
+                              num_traj=16, heads=2, dim_head=16)
+    dit = dataclasses.replace(base.dit, width=32, layers=1, heads=2, input_channels=20, output_channels=20,
+                              video_dim=24)
+    sampler = dataclasses.replace(base.sampler, steps=3)
+    return dataclasses.replace(base, name="tiny", vae=vae, dit=dit, sampler=sampler, min_tokens=16,
+                               max_tokens=16, image_size=S)
+
+
+def tiny_encoder_config(cfg):
+    return silhouette_encoder_config(cfg, patch=4, tubelet=2, width=32, depth=1, heads=2)
+
+
+@pytest.fixture(scope="module")
+def clips():
+    cfg = tiny_config()
+    sizes = [(6, 6), (5, 8), (7, 5), (6, 7), (5, 5), (6, 6)]
+    return [prepare_clip(toy_clip(i, frames=T, image_size=S, rows=r, cols=c), cfg, 2)
+            for i, (r, c) in enumerate(sizes)]
+
+
+#################################################################################
+#                                    EucD                                       #
+#################################################################################
+
+
+def _seq(seed=0, b=2, n=30):
+    g = torch.Generator().manual_seed(seed)
+    cond = torch.randn(b, n, 3, generator=g, dtype=torch.float64)
+    seq = cond[:, None] + 0.1 * torch.randn(b, T, n, 3, generator=g, dtype=torch.float64)
+    return cond, seq
+
+
+def test_eucd_ignores_each_sequences_own_translation():
+    cond, seq = _seq()
+    assert float(metrics.eucd(seq + torch.tensor([0.3, -2.0, 5.0]), seq, cond).abs().max()) < 1e-12
+
+
+def test_eucd_is_the_mean_distance_over_the_condition_scale():
+    cond, seq = _seq(1)
+    n = seq.shape[2]
+    d = torch.zeros_like(seq)
+    d[:, 1:, : n // 2, 0] = 0.2  # half the vertices move by 0.2 along x in frames 1..T-1; frame 0 exact
+    d[:, 1:, n // 2 :, 0] = -0.2 * (n // 2) / (n - n // 2)  # keeps frame centroids fixed: no re-centring
+    pred = seq + d
+    scale = (cond - cond.mean(1, keepdim=True)).abs().amax((1, 2))
+    expected = d.norm(dim=-1).mean((1, 2)) / scale
+    torch.testing.assert_close(metrics.eucd(pred, seq, cond), expected.double())
+    assert float(metrics.first_frame_eucd(pred, seq, cond).abs().max()) < 1e-12
+
+
+def test_eucd_ignores_padded_vertices():
+    cond, seq = _seq(2, b=1, n=20)
+    pred = seq + 0.05 * torch.randn(seq.shape, generator=torch.Generator().manual_seed(3), dtype=seq.dtype)
+    ref = metrics.eucd(pred, seq, cond)
+    pad = lambda x, v: torch.cat([x, torch.full((*x.shape[:-2], 7, 3), v)], dim=-2)  # noqa: E731
+    mask = torch.arange(27)[None] < 20
+    out = metrics.eucd(pad(pred, 100.0), pad(seq, -50.0), pad(cond, 9.0), mask)
+    torch.testing.assert_close(out, ref)
+
+
+def test_static_baseline_scores_the_motion():
+    cond, seq = _seq(4)
+    stat = metrics.static_baseline(cond, T)
+    assert stat.shape == seq.shape
+    assert float(metrics.eucd(stat, stat, cond).max()) == 0.0
+    assert float(metrics.eucd(stat, seq, cond).min()) > 0.01
+
+
+#################################################################################
+#                             Schedule and data                                 #
+#################################################################################
+
+
+def test_warmup_cosine():
+    assert warmup_cosine(0, 100, 10, 1.0) == pytest.approx(0.1)
+    assert warmup_cosine(9, 100, 10, 1.0) == pytest.approx(1.0)
+    assert warmup_cosine(55, 100, 10, 1.0, 0.0) == pytest.approx(0.5)
+    assert warmup_cosine(100, 100, 10, 1.0, 0.05) == pytest.approx(0.05)
+    lrs = [warmup_cosine(s, 100, 10, 1.0) for s in range(10, 101)]
+    assert all(a >= b for a, b in zip(lrs, lrs[1:], strict=False))
+
+
+def test_prepare_clip_normalises_like_the_model(clips):
+    it = clips[0]
+    cond, seq = it.pc[0], it.pc[1:]
+    assert float(cond.mean(0).abs().max()) < 1e-6  # condition centred on itself
+    assert float(seq[0].mean(0).abs().max()) < 1e-6  # sequence centred on its first frame
+    assert float(cond.abs().max()) == pytest.approx(1.0, abs=1e-6)  # shared scale from the condition
+    assert it.pooled.shape == (T, S // 2, S // 2) and it.pooled.dtype == torch.uint8
+    assert int(it.pooled.max()) > 200  # the subject is visible
+
+
+def test_collate_pads_with_a_validity_mask(clips):
+    b = collate(clips[:2])
+    n0, n1 = clips[0].n_vertices, clips[1].n_vertices
+    assert b.pc.shape == (2, T + 1, max(n0, n1), 3)
+    assert b.valid_mask.sum(1).tolist() == [n0, n1]
+    assert b.graph.index.shape[:2] == (2, max(n0, n1))
+    assert float(b.pooled.max()) <= 1.0
+
+
+#################################################################################
+#                         Resumable stages, bundle                              #
+#################################################################################
+
+
+def _params(module):
+    return torch.cat([p.detach().flatten() for p in module.state_dict().values() if p.is_floating_point()])
+
+
+def test_vae_training_lowers_the_loss_and_resumes_exactly(clips, tmp_path):
+    cfg = tiny_config()
+    tc = VAETrainConfig(steps=12, batch_size=2, lr=3e-3, warmup=2, val_every=6, ckpt_every=4)
+    straight = train_vae(cfg, clips[:4], clips[4:], tmp_path / "a", tc, progress=False)
+    train_vae(cfg, clips[:4], clips[4:], tmp_path / "b", dataclasses.replace(tc, stop_at_step=5), progress=False)
+    assert load_checkpoint(tmp_path / "b" / "vae_last.pt")["step"] == 5
+    resumed = train_vae(cfg, clips[:4], clips[4:], tmp_path / "b", tc, progress=False)
+    torch.testing.assert_close(_params(resumed), _params(straight), rtol=0, atol=0)
+    log = read_jsonl(tmp_path / "a" / "vae_log.jsonl")
+    losses = [r["loss"] for r in log if r["kind"] == "train"]
+    assert len(losses) == 12 and np.mean(losses[-4:]) < np.mean(losses[:4])
+    assert [r["step"] for r in log if r["kind"] == "val"] == [6, 12]
+    assert any(r["kind"] == "resume" for r in read_jsonl(tmp_path / "b" / "vae_log.jsonl"))
+
+
+@pytest.fixture(scope="module")
+def trained(clips, tmp_path_factory):
+    """A tiny VAE + DiT + encoder trained for a few steps, with statistics and a run directory."""
+    cfg, enc_cfg = tiny_config(), tiny_encoder_config(tiny_config())
+    run = tmp_path_factory.mktemp("run")
+    vae = train_vae(cfg, clips[:4], clips[4:], run, VAETrainConfig(steps=6, batch_size=2, lr=3e-3, warmup=2,
+                                                                   val_every=3), progress=False)
+    lat = extract_latents(vae, cfg, clips)
+    stats = latent_stats(lat[:4], cfg)
+    tc = DiTTrainConfig(steps=8, batch_size=3, lr=1e-3, warmup=2, val_every=4, val_gen_clips=2, ckpt_every=2)
+    dit, enc = train_dit(cfg, enc_cfg, vae, stats, lat[:4], clips[:4], lat[4:], clips[4:], run, tc,
+                         progress=False)
+    return dict(cfg=cfg, enc_cfg=enc_cfg, vae=vae, dit=dit, enc=enc, stats=stats, lat=lat, run=run, tc=tc)
+
+
+def test_latent_statistics_standardise_the_training_latents(trained):
+    x = trained["stats"].scale(trained["lat"][:4]).reshape(-1, 20)
+    torch.testing.assert_close(x.mean(0), torch.zeros(20), atol=1e-4, rtol=0)
+    torch.testing.assert_close(x.std(0), torch.ones(20), atol=1e-3, rtol=0)
+
+
+def test_dit_training_resumes_exactly(trained, clips, tmp_path):
+    t, cfg = trained, trained["cfg"]
+    args = (cfg, t["enc_cfg"], t["vae"], t["stats"], t["lat"][:4], clips[:4], t["lat"][4:], clips[4:], tmp_path)
+    train_dit(*args, dataclasses.replace(t["tc"], stop_at_step=3), progress=False)
+    train_dit(*args, t["tc"], progress=False)
+    ref = load_checkpoint(t["run"] / "dit_last.pt")
+    got = load_checkpoint(tmp_path / "dit_last.pt")
+    assert got["step"] == ref["step"] == 8
+    for part in ("dit", "encoder"):
+        for k, v in ref[part].items():
+            assert torch.equal(got[part][k], v), (part, k)
+    vals = [r for r in read_jsonl(t["run"] / "dit_log.jsonl") if r["kind"] == "val"]
+    assert [r["step"] for r in vals] == [4, 8]
+    assert all(math.isfinite(r["gen_eucd"]) and math.isfinite(r["flow_loss"]) for r in vals)
+
+
+def test_bundle_round_trip_and_deterministic_generation(trained, clips, tmp_path):
+    t = trained
+    path = save_bundle(tmp_path / "b.safetensors", t["cfg"], t["vae"], t["dit"], t["enc"], t["stats"],
+                       dtype=torch.float32)
+    b = load_bundle(path)
+    batch = collate(clips[4:])
+
+    def run(bundle, seed):
+        tokens = bundle.video_encoder(batch.pooled.repeat_interleave(2, -1).repeat_interleave(2, -2))
+        return generate(bundle.config, bundle.vae, bundle.dit, bundle.video_encoder, bundle.stats, batch.cond,
+                        batch.valid_mask, batch.graph, tokens, seed=seed)
+
+    ref = run(_as_bundle(t), 7)
+    a, a2, other = run(b, 7), run(b, 7), run(b, 8)
+    assert a.shape == (2, T, batch.pc.shape[2], 3) and torch.isfinite(a).all()
+    assert torch.equal(a, a2)
+    torch.testing.assert_close(a, ref, atol=1e-5, rtol=1e-5)
+    assert float((a - other).abs().max()) > 0  # the seed matters
+    res = evaluate_bundle(b, clips[4:], progress=False)
+    for k in ("vae_recon_eucd", "gen_eucd", "gen_first_frame_eucd", "static_eucd", "gen_over_static"):
+        assert math.isfinite(res[k]) and res[k] >= 0
+    assert res["clips"] == 2
+
+
+def _as_bundle(t):
+    from model.train.bundle import Bundle
+
+    return Bundle(t["cfg"], t["vae"], t["dit"], t["enc"], t["stats"], t["enc_cfg"])
+
+
+def test_fp16_bundle_is_half_the_size(trained, tmp_path):
+    t = trained
+    args = (t["cfg"], t["vae"], t["dit"], t["enc"], t["stats"])
+    p32 = save_bundle(tmp_path / "a.safetensors", *args, dtype=torch.float32)
+    p16 = save_bundle(tmp_path / "b.safetensors", *args, dtype=torch.float16)
+    assert p16.stat().st_size < 0.6 * p32.stat().st_size
+    b = load_bundle(p16)
+    assert all(p.dtype == torch.float32 for p in b.dit.parameters())
+
+
+def test_eval_cli_on_toy_clips(trained, tmp_path):
+    from typer.testing import CliRunner
+
+    from worker.cli import app
+
+    t = trained
+    path = save_bundle(tmp_path / "b.safetensors", t["cfg"], t["vae"], t["dit"], t["enc"], t["stats"])
+    out = tmp_path / "eval.json"
+    res = CliRunner().invoke(app, ["train", "eval", "--data", "toy", "--weights", str(path), "--clips", "2",
+                                   "--threads", "1", "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    figures = json.loads(out.read_text())
+    assert figures["clips"] == 2 and figures["static_eucd"] > 0

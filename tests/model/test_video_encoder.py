@@ -1,0 +1,74 @@
+"""The built-in silhouette video encoder: shapes, patch layout, exact pooling, init, determinism."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from model.config import small
+from model.video import SilhouetteEncoder, SilhouetteEncoderConfig, silhouette_encoder_config
+
+TINY = SilhouetteEncoderConfig(frames=8, image_size=32, pool=2, patch=4, tubelet=2, width=32, depth=1,
+                               heads=2, out_dim=24)
+
+
+def test_small_preset_shapes():
+    cfg = silhouette_encoder_config(small())
+    assert (cfg.frames, cfg.image_size, cfg.out_dim) == (64, 128, small().dit.video_dim)
+    enc = SilhouetteEncoder(cfg).eval()
+    with torch.no_grad():
+        out = enc(torch.rand(1, 64, 128, 128))
+    assert out.shape == (1, cfg.num_tokens, 256)
+    assert cfg.num_tokens == 16 * 16
+    assert sum(p.numel() for p in enc.parameters()) < 3_000_000  # a small part of the 30 MB budget
+
+
+def test_patchify_puts_a_pixel_in_its_tubelet():
+    enc = SilhouetteEncoder(TINY)
+    x = torch.zeros(1, 8, 16, 16)  # pooled side 16, 4x4 patches of 4 px, 4 time slots
+    x[0, 5, 9, 2] = 1.0  # frame 5 -> slot 2 (frame 1 within it); row 9 -> patch row 2; col 2 -> patch col 0
+    tok = enc.patchify(x)
+    assert tok.shape == (1, 4 * 16, 2 * 4 * 4)
+    nz = torch.nonzero(tok[0])
+    assert nz.tolist() == [[2 * 16 + 2 * 4 + 0, 1 * 16 + (9 % 4) * 4 + 2]]
+
+
+def test_pool_is_exact_area_average():
+    enc = SilhouetteEncoder(TINY)
+    x = torch.rand(2, 8, 32, 32)
+    ref = x.reshape(2, 8, 16, 2, 16, 2).mean((3, 5))
+    torch.testing.assert_close(enc.pool(x), ref)
+    torch.testing.assert_close(enc(x), enc.forward_pooled(ref))
+
+
+def test_every_parameter_gets_gradient_at_init():
+    torch.manual_seed(0)
+    enc = SilhouetteEncoder(TINY)
+    enc(torch.rand(2, 8, 32, 32)).pow(2).sum().backward()
+    for name, p in enc.named_parameters():
+        assert p.grad is not None and float(p.grad.abs().max()) > 0, name
+
+
+def test_output_depends_on_the_silhouettes_and_is_deterministic():
+    torch.manual_seed(1)
+    enc = SilhouetteEncoder(TINY).eval()
+    a, b = torch.rand(1, 8, 32, 32), torch.rand(1, 8, 32, 32)
+    with torch.no_grad():
+        ya, ya2, yb = enc(a), enc(a), enc(b)
+    assert torch.equal(ya, ya2)
+    assert float((ya - yb).abs().max()) > 1e-3
+
+
+def test_bad_shapes_and_configs_raise():
+    enc = SilhouetteEncoder(TINY)
+    with pytest.raises(ValueError, match="expected pooled"):
+        enc(torch.rand(1, 7, 32, 32))
+    with pytest.raises(ValueError):
+        SilhouetteEncoderConfig(image_size=100)
+    with pytest.raises(ValueError):
+        SilhouetteEncoderConfig(frames=63)
+
+
+def test_config_json_round_trip():
+    cfg = silhouette_encoder_config(small(), depth=3)
+    assert SilhouetteEncoderConfig.from_json(cfg.to_json()) == cfg
