@@ -1,8 +1,9 @@
 """Where training clips come from, and a cache of prepared clips per run.
 
-A data spec is either ``toy`` / ``toy:SEED`` (the toy tubes of :func:`model.train.data.toy_clip`, for
-smoke runs and tests) or a directory written by ``rdmesh data generate`` (the synthetic data
-engine's shards, read through :mod:`model.data`). ``split`` is ``train`` or ``val``.
+A data spec is ``toy`` / ``toy:SEED`` (the toy tubes of :func:`model.train.data.toy_clip`, for smoke
+runs and tests), ``interim`` (clips from the data engine's subject and motion generators,
+:mod:`model.train.interim_source`; splits ``train`` / ``val`` / ``test`` on disjoint seeds) or a
+directory written by ``rdmesh data generate`` (the synthetic data engine's shards).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from model.config import ModelConfig
 from model.train.data import Clip, PreparedClip, prepare_clip, toy_clip
 
 TOY_VAL_OFFSET = 1_000_000  # toy validation seeds never meet training seeds
+INTERIM_OFFSETS = (1_000_000, 2_000_000)  # interim val / test seeds
 
 
 def iter_clips(
@@ -30,6 +32,14 @@ def iter_clips(
         off = TOY_VAL_OFFSET if split == "val" else 0
         for i in range(n):
             yield toy_clip(base + off + i, frames=frames, image_size=image_size)
+        return
+    if spec == "interim" or spec.startswith("interim:"):
+        from model.train.interim_source import interim_clip
+
+        base = int(spec.split(":", 1)[1]) if ":" in spec else 0
+        off = {"train": 0, "val": INTERIM_OFFSETS[0], "test": INTERIM_OFFSETS[1]}[split]
+        for i in range(256 if limit is None else limit):
+            yield interim_clip(base + off + i, frames=frames, image_size=image_size)
         return
     yield from _engine_clips(Path(spec), split, limit)
 
@@ -73,8 +83,9 @@ def prepared_split(
     if cache is not None and cache.is_file():
         items = _unpack(torch.load(str(cache), weights_only=True))
         return items if limit is None else items[:limit]
+    clips = iter_clips(spec, split, limit, cfg.T, cfg.image_size)
     items = [prepare_clip(c, cfg, pool)
-             for c in tqdm(iter_clips(spec, split, limit, cfg.T, cfg.image_size), desc=f"prepare {split}", disable=not progress)]
+             for c in tqdm(clips, desc=f"prepare {split}", disable=not progress)]
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
         torch.save(_pack(items), str(cache))

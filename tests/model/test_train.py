@@ -244,3 +244,29 @@ def test_eval_cli_on_toy_clips(trained, tmp_path):
     assert res.exit_code == 0, res.output
     figures = json.loads(out.read_text())
     assert figures["clips"] == 2 and figures["static_eucd"] > 0
+
+
+#################################################################################
+#                           Interim decimation                                  #
+#################################################################################
+
+
+def test_cluster_decimation_fits_the_budget_and_averages_motion():
+    from model.train.interim_source import cluster_average, cluster_decimate
+    from tests.model.test_networks import grid_faces
+
+    rows, cols = 30, 30
+    y, x = np.meshgrid(np.linspace(0, 1, rows), np.linspace(0, 1, cols), indexing="ij")
+    rest = np.stack([x, y, 0.1 * np.sin(3 * x)], -1).reshape(-1, 3)
+    labels, faces = cluster_decimate(rest, grid_faces(rows, cols), 200)
+    m = int(labels.max()) + 1
+    assert 50 <= m <= 200 and labels.shape == (rows * cols,)
+    assert faces.min() >= 0 and faces.max() < m
+    assert np.all((faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2]))
+    seq = rest[None] + np.array([[0.5, 0.0, 0.0], [0.0, -1.0, 2.0]])[:, None]  # (2, N, 3) rigid shifts
+    avg = cluster_average(seq, labels)
+    np.testing.assert_allclose(avg[1] - avg[0], np.broadcast_to([-0.5, -1.0, 2.0], (m, 3)), atol=1e-12)
+    for c in (0, m // 2, m - 1):
+        np.testing.assert_allclose(avg[0, c], seq[0][labels == c].mean(0))
+    same, f2 = cluster_decimate(rest, grid_faces(rows, cols), 5000)  # under the budget: unchanged
+    assert np.array_equal(same, np.arange(rows * cols)) and len(f2) == len(grid_faces(rows, cols))
