@@ -28,6 +28,8 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+RUNS = 3  # timed runs per measurement (after a warm-up)
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from model import dmesh, flow  # noqa: E402
@@ -53,14 +55,17 @@ def grid_mesh(n: int, seed: int = 0) -> tuple[torch.Tensor, np.ndarray]:
 
 
 def timed(fn, runs: int = 3) -> tuple[float, object]:
-    """Median wall time of ``runs`` calls after one warm-up; returns (seconds, last result)."""
+    """Best wall time of ``runs`` calls after one warm-up; returns (seconds, last result).
+
+    The best, not the median: on a CPU shared with other jobs the slower runs measure the neighbours.
+    """
     out = fn()
     times = []
     for _ in range(runs):
         t = time.perf_counter()
         out = fn()
         times.append(time.perf_counter() - t)
-    return statistics.median(times), out
+    return min(times), out
 
 
 def flops_of(fn) -> float:
@@ -105,9 +110,7 @@ def bench_preset(cfg: ModelConfig, sizes: list[int], full_sample: bool, video_to
         bench_size(cfg, vae, dit, vid, n_req, full_sample)
 
 
-def bench_size(
-    cfg: ModelConfig, vae: RDMeshVAE, dit: RDMeshDiT, vid: torch.Tensor, n_req: int, full: bool
-) -> None:
+def bench_size(cfg: ModelConfig, vae: RDMeshVAE, dit: RDMeshDiT, vid: torch.Tensor, n_req: int, full: bool) -> None:
     """One row per precision for a mesh of about ``n_req`` vertices, then the preset's own mix."""
     s = cfg.sampler
     evals = flow.evaluations_per_sample(s.method, s.steps)
@@ -117,7 +120,7 @@ def bench_size(
     cond = dmesh.normalise(verts, variant="inference")[0][None]  # (1, N, 3)
     mask = torch.ones(1, n, dtype=torch.bool)
     t_graph, graph = timed(
-        lambda: build_graph([faces], n, [n], cfg.vae.neighbour_mode, cfg.num_hops, cfg.alpha_hops), runs=1
+        lambda: build_graph([faces], n, [n], cfg.vae.neighbour_mode, cfg.num_hops, cfg.alpha_hops), runs=RUNS
     )
     pc = cond[:, None].expand(-1, cfg.T + 1, -1, -1)
     ctx = dit.video_context(torch.cat([vid, torch.zeros_like(vid)]))
@@ -127,8 +130,8 @@ def bench_size(
     parts: dict[bool, tuple[float, float, float]] = {}
     for bf16 in (False, True):
         with torch.no_grad(), autocast(bf16):
-            t_x0, (x0, e0, _) = timed(lambda: vae.encode_geometry(cond, mask, graph, k), runs=1)
-            t_all, _ = timed(lambda: vae.encode(pc, mask, graph, k, sample_posterior=False), runs=1)
+            t_x0, (x0, e0, _) = timed(lambda: vae.encode_geometry(cond, mask, graph, k), runs=RUNS)
+            t_all, _ = timed(lambda: vae.encode(pc, mask, graph, k, sample_posterior=False), runs=RUNS)
             t_call, _ = timed(lambda: dit(xin, tt, context=ctx), runs=3)
         x0s = x0[..., : cfg.vae.latent_dim].float()
         if run_sample:
@@ -142,21 +145,19 @@ def bench_size(
                     method=s.method,
                     autocast_dtype=torch.bfloat16 if bf16 else None,
                 ),
-                runs=1,
+                runs=RUNS,
             )
             lat = res.samples
         else:
             t_sample, lat = t_call * evals, torch.randn(1, k, cfg.dit.output_channels)
         with torch.no_grad(), autocast(bf16):
-            t_dec, _ = timed(lambda lat=lat, e0=e0: vae.decode(lat, cond, e0), runs=1)
+            t_dec, _ = timed(lambda lat=lat, e0=e0: vae.decode(lat, cond, e0), runs=RUNS)
         parts[bf16] = (t_x0, t_sample, t_dec)
         flop_txt = ""
         if not bf16:
             with torch.no_grad():
                 # the counter books sparse CSR products as dense: count the neighbour layers by hand
-                f_enc = flops_of(lambda: vae.encode_geometry(cond, mask, None, k)) + neighbour_gflops(
-                    cfg, n, graph
-                )
+                f_enc = flops_of(lambda: vae.encode_geometry(cond, mask, None, k)) + neighbour_gflops(cfg, n, graph)
                 f_call = flops_of(lambda: dit(xin, tt, context=ctx))
                 f_dec = flops_of(lambda lat=lat, e0=e0: vae.decode(lat, cond, e0))
             flop_txt = f"{f_enc:.1f}/{f_call:.1f}/{f_call * evals:.0f}/{f_dec:.1f}"
@@ -189,7 +190,7 @@ def bench_neighbour_50k(cfg: ModelConfig) -> None:
     e = torch.randn(1, n, cfg.vae.dim)
     mode = "sparse"  # the release's exact semantics at this size need O(N²) time (mode sparse_official)
     with torch.no_grad():
-        t_attn, _ = timed(lambda: layer(e, g, mode=mode), runs=1)
+        t_attn, _ = timed(lambda: layer(e, g, mode=mode), runs=RUNS)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(
         f"neighbour attention {cfg.name}: N={n} D={cfg.vae.dim} hops={cfg.num_hops} k={idx.shape[1]} "
@@ -221,7 +222,10 @@ def main() -> None:
     ap.add_argument("--video-tokens", type=int, default=0, help="0: 1088 for official, 256 for small")
     ap.add_argument("--full-official", action="store_true", help="run the official 126-call sample in full")
     ap.add_argument("--skip-50k", action="store_true")
+    ap.add_argument("--runs", type=int, default=3, help="timed runs per measurement (best is printed)")
     args = ap.parse_args()
+    global RUNS
+    RUNS = args.runs
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     for name in args.presets:
