@@ -2,9 +2,529 @@ openapi: 3.1.0
 info:
   title: R-DMesh animation service
   description: Animate a static 3D mesh (GLB) to follow a monocular video. Jobs are
-    queued and polled.
+    queued and polled. Every error is application/problem+json with a stable `code`
+    (docs/errors.md).
   version: 0.1.0
 paths:
+  /animate:
+    post:
+      tags:
+      - jobs
+      summary: Submit an animation job
+      description: 'Upload a mesh (``mesh``) and a video (``video``) with optional
+        parameters; the job is queued.
+
+
+        Parameters come as a ``params`` JSON object and/or one form field per parameter.
+        The upload is
+
+        refused before anything is queued when it is too big (413), not a format we
+        read (415) or
+
+        invalid (422); 503 with ``Retry-After`` when the queue is full or unreachable.'
+      operationId: animate_animate_post
+      security:
+      - APIKeyHeader: []
+      parameters:
+      - name: Idempotency-Key
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            minLength: 1
+            maxLength: 200
+          - type: 'null'
+          description: 'Same key and same request: the same job; same key, other request:
+            422.'
+          title: Idempotency-Key
+        description: 'Same key and same request: the same job; same key, other request:
+          422.'
+      responses:
+        '202':
+          description: 'Accepted: the job resource'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+          headers:
+            Location:
+              description: URL of the job
+              schema:
+                type: string
+        '400':
+          description: Malformed request
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '401':
+          description: Missing or wrong API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: Invalid input
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Queue unavailable or full (see Retry-After)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required:
+              - mesh
+              - video
+              properties:
+                mesh:
+                  type: string
+                  format: binary
+                  description: 'The static mesh: GLB, or glTF with embedded buffers.'
+                video:
+                  type: string
+                  format: binary
+                  description: 'The motion: MP4/MOV, WebM/MKV or GIF (sniffed, not
+                    by name).'
+                params:
+                  type: string
+                  description: AnimateParams as a JSON object (alternative to the
+                    fields).
+                preset:
+                  type: string
+                  description: 'AnimateParams.preset as text: Model preset: the bundled
+                    CPU model or the paper''s.'
+                steps:
+                  type: string
+                  description: 'AnimateParams.steps as text: Sampler grid points;
+                    default: the preset''s.'
+                cfg_scale:
+                  type: string
+                  description: 'AnimateParams.cfg_scale as text: Classifier-free guidance;
+                    default: preset''s.'
+                seed:
+                  type: string
+                  description: 'AnimateParams.seed as text: Seed of every random draw:
+                    same seed, same result.'
+                start:
+                  type: string
+                  description: 'AnimateParams.start as text: Start time in the video,
+                    seconds.'
+                span:
+                  type: string
+                  description: 'AnimateParams.span as text: Resample this many seconds
+                    into the model''s T frames (default: first T).'
+                segmentation:
+                  type: string
+                  description: 'AnimateParams.segmentation as text: How the subject
+                    is separated from the background.'
+                chroma:
+                  type: string
+                  description: 'AnimateParams.chroma as text: Background colour for
+                    segmentation=chroma (RGB).'
+                view:
+                  type: string
+                  description: 'AnimateParams.view as text: Camera yaw around the
+                    subject in degrees: 0 front, 90 its left side.'
+                device:
+                  type: string
+                  description: 'AnimateParams.device as text: Where the model runs.'
+                quantize:
+                  type: string
+                  description: 'AnimateParams.quantize as text: Encoding of the morph
+                    targets.'
+                preview:
+                  type: string
+                  description: 'AnimateParams.preview as text: Render the preview
+                    MP4.'
+              additionalProperties: false
+  /jobs/{job_id}:
+    get:
+      tags:
+      - jobs
+      summary: Read a job
+      description: Status, progress, timings, error and output links of a job.
+      operationId: get_job_jobs__job_id__get
+      security:
+      - APIKeyHeader: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          pattern: ^[A-Za-z0-9_-]{1,64}$
+          description: The job id from POST /animate.
+          title: Job Id
+        description: The job id from POST /animate.
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+          headers:
+            Retry-After:
+              description: Poll again after (s), while not finished
+              schema:
+                type: integer
+        '401':
+          description: Missing or wrong API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Not found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '410':
+          description: Expired
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: Invalid input
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Queue unavailable or full (see Retry-After)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+    delete:
+      tags:
+      - jobs
+      summary: Cancel a job
+      description: 'Queued: never starts; running: stops at its next stage boundary;
+        finished: unchanged.'
+      operationId: cancel_job_jobs__job_id__delete
+      security:
+      - APIKeyHeader: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          pattern: ^[A-Za-z0-9_-]{1,64}$
+          description: The job id from POST /animate.
+          title: Job Id
+        description: The job id from POST /animate.
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+        '401':
+          description: Missing or wrong API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Not found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '410':
+          description: Expired
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: Invalid input
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Queue unavailable or full (see Retry-After)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /jobs/{job_id}/animation.glb:
+    get:
+      tags:
+      - jobs
+      summary: Download the animated GLB
+      description: The animated mesh (morph targets keyed at the video's frame times);
+        409 before the job succeeded.
+      operationId: animation_jobs__job_id__animation_glb_get
+      security:
+      - APIKeyHeader: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          pattern: ^[A-Za-z0-9_-]{1,64}$
+          description: The job id from POST /animate.
+          title: Job Id
+        description: The job id from POST /animate.
+      responses:
+        '200':
+          description: The file (Range requests answered with 206)
+          content:
+            model/gltf-binary:
+              schema:
+                type: string
+                format: binary
+        '206':
+          description: Part of the file
+          content:
+            model/gltf-binary:
+              schema:
+                type: string
+                format: binary
+        '400':
+          description: Malformed request
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '401':
+          description: Missing or wrong API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Not found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: Not finished
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '410':
+          description: Expired
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '416':
+          description: Range not satisfiable
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: Invalid input
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Queue unavailable or full (see Retry-After)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /jobs/{job_id}/preview.mp4:
+    get:
+      tags:
+      - jobs
+      summary: Download the preview video
+      description: Input frames beside the rendered result; 404 when the job ran with
+        ``preview=false``.
+      operationId: preview_jobs__job_id__preview_mp4_get
+      security:
+      - APIKeyHeader: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          pattern: ^[A-Za-z0-9_-]{1,64}$
+          description: The job id from POST /animate.
+          title: Job Id
+        description: The job id from POST /animate.
+      responses:
+        '200':
+          description: The file (Range requests answered with 206)
+          content:
+            video/mp4:
+              schema:
+                type: string
+                format: binary
+        '206':
+          description: Part of the file
+          content:
+            video/mp4:
+              schema:
+                type: string
+                format: binary
+        '400':
+          description: Malformed request
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '401':
+          description: Missing or wrong API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Not found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: Not finished
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '410':
+          description: Expired
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '416':
+          description: Range not satisfiable
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: Invalid input
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Queue unavailable or full (see Retry-After)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /jobs/{job_id}/report.json:
+    get:
+      tags:
+      - jobs
+      summary: Download the JSON report
+      description: Figures of the result (silhouette IoU against the video, timings,
+        warnings).
+      operationId: report_jobs__job_id__report_json_get
+      security:
+      - APIKeyHeader: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          pattern: ^[A-Za-z0-9_-]{1,64}$
+          description: The job id from POST /animate.
+          title: Job Id
+        description: The job id from POST /animate.
+      responses:
+        '200':
+          description: The file (Range requests answered with 206)
+          content:
+            application/json:
+              schema:
+                type: string
+                format: binary
+        '206':
+          description: Part of the file
+          content:
+            application/json:
+              schema:
+                type: string
+                format: binary
+        '400':
+          description: Malformed request
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '401':
+          description: Missing or wrong API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Not found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: Not finished
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '410':
+          description: Expired
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '416':
+          description: Range not satisfiable
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: Invalid input
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Queue unavailable or full (see Retry-After)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /healthz:
     get:
       tags:
@@ -18,8 +538,150 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Health'
+  /readyz:
+    get:
+      tags:
+      - health
+      summary: Readyz
+      description: Ready when Redis answers, storage is writable, a worker is alive
+        and upload validation is up.
+      operationId: readyz_readyz_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Ready'
+        '503':
+          description: Queue unavailable or full (see Retry-After)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /metrics:
+    get:
+      tags:
+      - health
+      summary: Metrics
+      description: 'Prometheus metrics: requests, job outcomes, durations per stage,
+        queue depth, workers.'
+      operationId: metrics_metrics_get
+      responses:
+        '200':
+          description: Prometheus text exposition format 0.0.4
+          content:
+            text/plain:
+              schema:
+                type: string
 components:
   schemas:
+    AnimateParams:
+      properties:
+        preset:
+          type: string
+          enum:
+          - small
+          - official
+          title: Preset
+          description: 'Model preset: the bundled CPU model or the paper''s.'
+          default: small
+        steps:
+          anyOf:
+          - type: integer
+            maximum: 256.0
+            minimum: 2.0
+          - type: 'null'
+          title: Steps
+          description: 'Sampler grid points; default: the preset''s.'
+        cfg_scale:
+          anyOf:
+          - type: number
+            maximum: 20.0
+            minimum: 0.0
+          - type: 'null'
+          title: Cfg Scale
+          description: 'Classifier-free guidance; default: preset''s.'
+        seed:
+          type: integer
+          maximum: 2147483647.0
+          minimum: 0.0
+          title: Seed
+          description: 'Seed of every random draw: same seed, same result.'
+          default: 0
+        start:
+          type: number
+          maximum: 3600.0
+          minimum: 0.0
+          title: Start
+          description: Start time in the video, seconds.
+          default: 0.0
+        span:
+          anyOf:
+          - type: number
+            maximum: 3600.0
+            exclusiveMinimum: 0.0
+          - type: 'null'
+          title: Span
+          description: 'Resample this many seconds into the model''s T frames (default:
+            first T).'
+        segmentation:
+          type: string
+          enum:
+          - auto
+          - alpha
+          - threshold
+          - chroma
+          title: Segmentation
+          description: How the subject is separated from the background.
+          default: auto
+        chroma:
+          anyOf:
+          - prefixItems:
+            - type: integer
+            - type: integer
+            - type: integer
+            type: array
+            maxItems: 3
+            minItems: 3
+          - type: 'null'
+          title: Chroma
+          description: Background colour for segmentation=chroma (RGB).
+        view:
+          type: number
+          maximum: 360.0
+          minimum: -360.0
+          title: View
+          description: 'Camera yaw around the subject in degrees: 0 front, 90 its
+            left side.'
+          default: 0.0
+        device:
+          type: string
+          enum:
+          - cpu
+          - cuda
+          - auto
+          title: Device
+          description: Where the model runs.
+          default: cpu
+        quantize:
+          type: string
+          enum:
+          - float32
+          - int16
+          title: Quantize
+          description: Encoding of the morph targets.
+          default: float32
+        preview:
+          type: boolean
+          title: Preview
+          description: Render the preview MP4.
+          default: true
+      additionalProperties: false
+      type: object
+      title: AnimateParams
+      description: What a user may choose for one animation job; every field has a
+        safe default.
     Health:
       properties:
         status:
@@ -34,3 +696,283 @@ components:
       - version
       title: Health
       description: The API answers.
+    InputFile:
+      properties:
+        bytes:
+          type: integer
+          title: Bytes
+        sha256:
+          type: string
+          title: Sha256
+        format:
+          type: string
+          title: Format
+      additionalProperties: true
+      type: object
+      required:
+      - bytes
+      - sha256
+      - format
+      title: InputFile
+    Inputs:
+      properties:
+        mesh:
+          $ref: '#/components/schemas/InputFile'
+        video:
+          $ref: '#/components/schemas/InputFile'
+      type: object
+      required:
+      - mesh
+      - video
+      title: Inputs
+      description: What was uploaded, as validated.
+    Job:
+      properties:
+        id:
+          type: string
+          title: Id
+        status:
+          type: string
+          enum:
+          - queued
+          - running
+          - succeeded
+          - failed
+          - canceled
+          title: Status
+        progress:
+          $ref: '#/components/schemas/Progress'
+        queue_position:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Queue Position
+          description: 0-based position while queued.
+        created_at:
+          type: string
+          title: Created At
+        started_at:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Started At
+        completed_at:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Completed At
+        expires_at:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Expires At
+          description: When the results (and this record) go away.
+        params:
+          $ref: '#/components/schemas/AnimateParams'
+        inputs:
+          $ref: '#/components/schemas/Inputs'
+        error:
+          anyOf:
+          - $ref: '#/components/schemas/JobError'
+          - type: 'null'
+        outputs:
+          anyOf:
+          - $ref: '#/components/schemas/Outputs'
+          - type: 'null'
+        metrics:
+          $ref: '#/components/schemas/Metrics'
+        urls:
+          $ref: '#/components/schemas/Links'
+      type: object
+      required:
+      - id
+      - status
+      - progress
+      - created_at
+      - params
+      - inputs
+      - metrics
+      - urls
+      title: Job
+      description: An animation job (Replicate-shaped).
+    JobError:
+      properties:
+        code:
+          type: string
+          title: Code
+          description: invalid_mesh, invalid_video, no_foreground, timeout, worker_lost,
+            canceled, …
+        reason:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Reason
+        message:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Message
+      type: object
+      required:
+      - code
+      title: JobError
+      description: Why a job failed or was canceled (the same codes as problem documents).
+    Links:
+      properties:
+        get:
+          type: string
+          title: Get
+        cancel:
+          type: string
+          title: Cancel
+      type: object
+      required:
+      - get
+      - cancel
+      title: Links
+    Metrics:
+      properties:
+        attempts:
+          type: integer
+          title: Attempts
+          default: 0
+        queue_time_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Queue Time S
+        run_time_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Run Time S
+        compute_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Compute S
+        job_overhead_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Job Overhead S
+        stages_s:
+          additionalProperties:
+            type: number
+          type: object
+          title: Stages S
+      additionalProperties: true
+      type: object
+      title: Metrics
+      description: Timings of the job (seconds).
+    Outputs:
+      properties:
+        animation:
+          type: string
+          title: Animation
+          description: URL of the animated GLB.
+        preview:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Preview
+          description: URL of the preview MP4 (null when not rendered).
+        report:
+          type: string
+          title: Report
+          description: URL of the JSON report.
+      type: object
+      required:
+      - animation
+      - report
+      title: Outputs
+      description: Where the results are (present once the job succeeded).
+    Progress:
+      properties:
+        stage:
+          type: string
+          title: Stage
+          description: queued, a pipeline stage (load_mesh … report), or done.
+        fraction:
+          type: number
+          maximum: 1.0
+          minimum: 0.0
+          title: Fraction
+        updated_at:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Updated At
+      type: object
+      required:
+      - stage
+      - fraction
+      title: Progress
+      description: 'Where the job is: a pipeline stage and the overall fraction done.'
+    Ready:
+      properties:
+        status:
+          type: string
+          const: ready
+          title: Status
+        checks:
+          additionalProperties: true
+          type: object
+          title: Checks
+      type: object
+      required:
+      - status
+      - checks
+      title: Ready
+      description: 'Readiness: every dependency the API needs to accept and run jobs.'
+    Problem:
+      additionalProperties: true
+      description: An RFC 9457 problem document with our stable ``code`` and finer
+        ``reason``.
+      properties:
+        type:
+          description: 'A URI naming the problem type: urn:rdmesh:error:<code>.'
+          title: Type
+          type: string
+        title:
+          title: Title
+          type: string
+        status:
+          title: Status
+          type: integer
+        detail:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          title: Detail
+        instance:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          title: Instance
+        code:
+          description: Stable machine-readable code (docs/errors.md).
+          title: Code
+          type: string
+        reason:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          description: Finer stable reason within the code.
+          title: Reason
+      required:
+      - type
+      - title
+      - status
+      - code
+      title: Problem
+      type: object
+  securitySchemes:
+    APIKeyHeader:
+      type: apiKey
+      description: Needed when the server has API keys.
+      in: header
+      name: X-API-Key

@@ -195,6 +195,18 @@ def _register_job_commands() -> None:
 _register_job_commands()
 
 
+# ---------------------------------------------------------------------- worker / serve / openapi
+def _register_service_commands() -> None:
+    from worker.cli_service import openapi, serve, worker
+
+    app.command("worker")(user_errors(worker))
+    app.command("serve")(user_errors(serve))
+    app.command("openapi")(user_errors(openapi))
+
+
+_register_service_commands()
+
+
 def _fmt(v: Any) -> str:
     return "(" + ", ".join(f"{x:.4g}" for x in v) + ")"
 

@@ -1,0 +1,138 @@
+"""Response schemas of the API (separate from the routes, FastAPI's "bigger applications" layout)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from worker.params import AnimateParams
+
+JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
+TERMINAL = ("succeeded", "failed", "canceled")
+
+
+class Progress(BaseModel):
+    """Where the job is: a pipeline stage and the overall fraction done."""
+
+    stage: str = Field(description="queued, a pipeline stage (load_mesh … report), or done.")
+    fraction: float = Field(ge=0.0, le=1.0)
+    updated_at: str | None = None
+
+
+class JobError(BaseModel):
+    """Why a job failed or was canceled (the same codes as problem documents)."""
+
+    code: str = Field(
+        description="invalid_mesh, invalid_video, no_foreground, timeout, worker_lost, canceled, …"
+    )
+    reason: str | None = None
+    message: str | None = None
+
+
+class Outputs(BaseModel):
+    """Where the results are (present once the job succeeded)."""
+
+    animation: str = Field(description="URL of the animated GLB.")
+    preview: str | None = Field(None, description="URL of the preview MP4 (null when not rendered).")
+    report: str = Field(description="URL of the JSON report.")
+
+
+class InputFile(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    bytes: int
+    sha256: str
+    format: str
+
+
+class Inputs(BaseModel):
+    """What was uploaded, as validated."""
+
+    mesh: InputFile
+    video: InputFile
+
+
+class Metrics(BaseModel):
+    """Timings of the job (seconds)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    attempts: int = 0
+    queue_time_s: float | None = None
+    run_time_s: float | None = None
+    compute_s: float | None = None
+    job_overhead_s: float | None = None
+    stages_s: dict[str, float] = Field(default_factory=dict)
+
+
+class Links(BaseModel):
+    get: str
+    cancel: str
+
+
+class Job(BaseModel):
+    """An animation job (Replicate-shaped)."""
+
+    id: str
+    status: JobStatus
+    progress: Progress
+    queue_position: int | None = Field(None, description="0-based position while queued.")
+    created_at: str
+    started_at: str | None = None
+    completed_at: str | None = None
+    expires_at: str | None = Field(None, description="When the results (and this record) go away.")
+    params: AnimateParams
+    inputs: Inputs
+    error: JobError | None = None
+    outputs: Outputs | None = None
+    metrics: Metrics
+    urls: Links
+
+
+class Ready(BaseModel):
+    """Readiness: every dependency the API needs to accept and run jobs."""
+
+    status: Literal["ready"]
+    checks: dict[str, Any]
+
+
+def multipart_request_body() -> dict[str, Any]:
+    """The OpenAPI request body of ``POST /animate`` (the route streams the body itself)."""
+    fields = AnimateParams.model_json_schema()["properties"]
+    text_fields = {
+        name: {
+            "type": "string",
+            "description": f"AnimateParams.{name} as text: {spec.get('description', '')}",
+        }
+        for name, spec in fields.items()
+    }
+    return {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["mesh", "video"],
+                    "properties": {
+                        "mesh": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "The static mesh: GLB, or glTF with embedded buffers.",
+                        },
+                        "video": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "The motion: MP4/MOV, WebM/MKV or GIF (sniffed, not by name).",
+                        },
+                        "params": {
+                            "type": "string",
+                            "description": "AnimateParams as a JSON object (alternative to the fields).",
+                        },
+                        **text_fields,
+                    },
+                    "additionalProperties": False,
+                }
+            }
+        },
+    }
