@@ -20,6 +20,7 @@ from model.train.data import Clip, PreparedClip, prepare_clip, toy_clip
 
 TOY_VAL_OFFSET = 1_000_000  # toy validation seeds never meet training seeds
 INTERIM_OFFSETS = (1_000_000, 2_000_000)  # interim val / test seeds
+ENGINE_MAX_VERTICES = 600  # shard clips above this are decimated for CPU training
 
 
 def iter_clips(
@@ -44,15 +45,43 @@ def iter_clips(
     yield from _engine_clips(Path(spec), split, limit)
 
 
-def _engine_clips(root: Path, split: str, limit: int | None) -> Iterator[Clip]:
-    """Clips of the synthetic data engine's shards under ``root``."""
-    from model.data.dataset import iter_split_clips  # the data engine (issue 4)
+def _shard_paths(root: Path, split: str) -> list[Path]:
+    for d in (root / split, root):
+        paths = sorted(d.glob("shard-*.safetensors"))
+        if paths:
+            return paths
+    raise FileNotFoundError(f"no shard-*.safetensors under {root / split} or {root}")
 
-    for i, c in enumerate(iter_split_clips(root, split)):
-        if limit is not None and i >= limit:
-            return
-        yield Clip(cond=np.asarray(c["cond"]), seq=np.asarray(c["seq"]), faces=np.asarray(c["faces"]),
-                   silhouettes=np.asarray(c["silhouettes"]), name=str(c.get("name", i)))
+
+def _engine_clips(root: Path, split: str, limit: int | None, max_vertices: int = ENGINE_MAX_VERTICES):
+    """Clips of the synthetic data engine's shards (``root/<split>/shard-*.safetensors``, else ``root``),
+    decimated by vertex clustering on the condition mesh when larger than ``max_vertices``."""
+    from safetensors import safe_open
+
+    from model.data.render import decompress_masks
+    from model.data.shards import read_sample, read_shard_header
+    from model.train.interim_source import cluster_average, cluster_decimate
+
+    k = 0
+    for path in _shard_paths(root, split):
+        header = read_shard_header(path)
+        shape = (int(header["n_frames"]), int(header["size"]), int(header["size"]))
+        with safe_open(str(path), framework="numpy") as f:
+            for i in range(int(header["count"])):
+                if limit is not None and k >= limit:
+                    return
+                c = read_sample(f, header, i)
+                cond, seq = np.asarray(c["cond"], np.float32), np.asarray(c["seq"], np.float32)
+                faces = np.asarray(c["faces"], np.int64)
+                if cond.shape[0] > max_vertices:
+                    labels, faces = cluster_decimate(cond, faces, max_vertices)
+                    cond = cluster_average(cond, labels).astype(np.float32)
+                    seq = cluster_average(seq, labels).astype(np.float32)
+                meta = c.get("meta", {})
+                name = f"{path.stem}/{i}:{meta.get('family', '')}/{meta.get('kind', '')}/{meta.get('motion', '')}"
+                yield Clip(cond=cond, seq=seq, faces=faces, silhouettes=decompress_masks(c["masks"], shape),
+                           name=name)
+                k += 1
 
 
 def _pack(items: list[PreparedClip]) -> dict:

@@ -270,3 +270,54 @@ def test_cluster_decimation_fits_the_budget_and_averages_motion():
         np.testing.assert_allclose(avg[0, c], seq[0][labels == c].mean(0))
     same, f2 = cluster_decimate(rest, grid_faces(rows, cols), 5000)  # under the budget: unchanged
     assert np.array_equal(same, np.arange(rows * cols)) and len(f2) == len(grid_faces(rows, cols))
+
+
+def test_engine_shards_are_read_and_decimated(tmp_path):
+    shards = pytest.importorskip("model.data.shards")
+    render = pytest.importorskip("model.data.render")
+    from model.train.sources import iter_clips
+    from tests.model.test_networks import grid_faces
+
+    rows, cols, t, s = 30, 30, 4, 16
+    y, x = np.meshgrid(np.linspace(0, 1, rows), np.linspace(0, 1, cols), indexing="ij")
+    cond = np.stack([x, y, 0.1 * np.sin(3 * x)], -1).reshape(-1, 3).astype(np.float32)
+    seq = (cond[None] + 0.01 * np.arange(t)[:, None, None]).astype(np.float16)
+    masks = np.random.default_rng(0).random((t, s, s)).astype(np.float32)
+    small_cond = cond[:100]
+    samples = [
+        shards.Sample(cond, seq, grid_faces(rows, cols).astype(np.int32), render.compress_masks(masks),
+                      {"family": "test"}),
+        shards.Sample(small_cond, seq[:, :100], grid_faces(10, 10).astype(np.int32),
+                      render.compress_masks(masks), {"family": "test"}),
+    ]
+    (tmp_path / "val").mkdir()
+    _write_shard(shards, tmp_path / "val" / shards.shard_name(0), samples, t, s)
+    clips = list(iter_clips(str(tmp_path), "val"))
+    assert len(clips) == 2
+    big, small_clip = clips
+    assert big.cond.shape[0] <= 600 and big.seq.shape == (t, big.cond.shape[0], 3)
+    np.testing.assert_allclose(big.seq[1] - big.seq[0], 0.01, atol=1e-3)  # the averaged motion
+    assert np.array_equal(small_clip.cond, small_cond) and small_clip.faces.shape == (len(grid_faces(10, 10)), 3)
+    np.testing.assert_allclose(small_clip.silhouettes, masks, atol=0.5 / 255 + 1e-6)
+    assert len(list(iter_clips(str(tmp_path), "val", limit=1))) == 1
+
+
+def _write_shard(shards, path, samples, t, s):
+    """The engine's shard layout (model/data/shards.py docstring), written here independently."""
+    from safetensors.numpy import save_file
+
+    def offsets(sizes):
+        return np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+
+    tensors = {
+        "cond": np.concatenate([x.cond.astype(np.float32) for x in samples]),
+        "seq": np.concatenate([np.ascontiguousarray(x.seq.transpose(1, 0, 2)) for x in samples]),
+        "faces": np.concatenate([x.faces for x in samples]),
+        "masks": np.frombuffer(b"".join(x.masks for x in samples), dtype=np.uint8).copy(),
+        "vertex_offsets": offsets([x.cond.shape[0] for x in samples]),
+        "face_offsets": offsets([x.faces.shape[0] for x in samples]),
+        "mask_offsets": offsets([len(x.masks) for x in samples]),
+    }
+    header = {"format": shards.FORMAT, "n_frames": t, "size": s, "count": len(samples),
+              "samples": [x.meta for x in samples]}
+    save_file(tensors, str(path), metadata={"rdmesh": json.dumps(header)})
