@@ -195,6 +195,28 @@ def _register_job_commands() -> None:
 _register_job_commands()
 
 
+@app.command("import-official")
+@user_errors
+def import_official(
+    src: Annotated[Path, typer.Argument(help="The official R-DMesh checkpoint directory (its ckpts/ layout).")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="Our safetensors file to write.")],
+    rf_exp: Annotated[str, typer.Option(help="DiT experiment folder name.")] = "rdmeshdit",
+    rf_epoch: Annotated[str, typer.Option(help="DiT epoch tag (rf_epoch_<tag>.pth).")] = "f",
+) -> None:
+    """Convert the released checkpoints (loaded with weights_only=True) into our safetensors layout."""
+    from model.weights import OfficialCheckpointError
+    from model.weights import import_official as run
+    from worker.errors import InvalidParameters
+
+    if not src.is_dir():
+        raise InvalidParameters("no_such_directory", f"{src} is not a directory")
+    try:
+        loaded = run(src, out, rf_exp=rf_exp, rf_epoch=rf_epoch)
+    except OfficialCheckpointError as exc:
+        raise InvalidParameters("bad_checkpoint", str(exc)) from None
+    typer.echo(f"wrote {out} (preset {loaded.cfg.name}, T={loaded.cfg.T})")
+
+
 # ---------------------------------------------------------------------- worker / serve / openapi
 def _register_service_commands() -> None:
     from worker.cli_service import openapi, serve, worker

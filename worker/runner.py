@@ -64,14 +64,13 @@ class ModelRunner:
 
     @classmethod
     def from_bundle(cls, path: str | Path, device: str = "cpu") -> ModelRunner:
-        """Load a bundled weights file (VAE + DiT + video encoder + statistics)."""
-        from model.weights import load_model
+        """Load a bundled weights file (VAE + DiT + video encoder + statistics, model.train.bundle)."""
+        from model.train.bundle import load_bundle
 
-        loaded = load_model(path, device=device)
-        missing = [n for n in ("vae", "dit", "stats", "video_encoder") if getattr(loaded, n, None) is None]
-        if missing:
-            raise ValueError(f"{path} lacks {', '.join(missing)}: not a complete model bundle")
-        return cls(loaded.cfg, loaded.vae, loaded.dit, loaded.video_encoder, loaded.stats, device)
+        b = load_bundle(path, device=device)
+        return cls(
+            b.config, b.vae, b.dit, b.video_encoder, b.stats, device, autocast_bf16=b.config.dit_autocast_bf16
+        )
 
     @torch.no_grad()
     def animate(

@@ -93,3 +93,22 @@ def test_silhouettes_parameter_errors(tmp_path) -> None:
     ]:
         result = runner.invoke(app, ["silhouettes", video, "-o", str(tmp_path / "s.mp4"), *args])
         assert result.exit_code == EXIT_USER_ERROR and f"/{reason}]" in result.output, result.output
+
+
+def test_import_official_command(tmp_path) -> None:
+    """`rdmesh import-official` converts a synthetic official layout; a broken one is a clean user error."""
+    from model.weights import load_model
+    from tests.model.test_weights import _official_dir
+
+    src = _official_dir(
+        tmp_path / "off", vae_wrapped=True, vae_prefix=True, dit_wrapped=True, dit_prefix=False, vae_epoch="3"
+    )
+    out = tmp_path / "official.safetensors"
+    result = runner.invoke(app, ["import-official", str(src), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    assert load_model(out).dit is not None
+    (src / "ckpts" / "rf_model" / "rdmeshdit" / "rf_epoch_f.pth").unlink()
+    result = runner.invoke(app, ["import-official", str(src), "-o", str(tmp_path / "x.safetensors")])
+    assert result.exit_code == EXIT_USER_ERROR and "error[invalid_parameters/" in result.output, result.output
+    result = runner.invoke(app, ["import-official", str(tmp_path / "nope"), "-o", str(out)])
+    assert result.exit_code == EXIT_USER_ERROR and "no_such_directory" in result.output
