@@ -64,19 +64,7 @@ def make_runner():
 
     if BUNDLED_WEIGHTS.is_file():
         return ModelRunner.from_bundle(BUNDLED_WEIGHTS), "bundled weights"
-    import torch
-
-    from model.config import preset
-    from model.dit import dit_from_config
-    from model.flow import LatentStats
-    from model.vae import vae_from_config
-    from model.video.silhouette_encoder import SilhouetteEncoder, silhouette_encoder_config
-
-    torch.manual_seed(0)
-    cfg = preset("small")
-    enc = SilhouetteEncoder(silhouette_encoder_config(cfg)).eval()
-    stats = LatentStats.identity(cfg.vae.latent_dim, cfg.vae.latent_dim_x1)
-    return ModelRunner(cfg, vae_from_config(cfg), dit_from_config(cfg), enc, stats), "UNTRAINED weights"
+    return ModelRunner.untrained("small"), "UNTRAINED weights"
 
 
 def run_case(mesh: Path, video: Path, runs: int) -> dict:

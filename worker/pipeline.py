@@ -138,6 +138,7 @@ def animate(
     runner: Any = None,
 ) -> Result:
     """Animate the mesh at ``mesh_path`` to follow the video at ``video_path``; write GLB, preview, report."""
+    from model.config import preset
     from model.silhouette import frame
     from worker.meshio import export_animated_glb, load_mesh
     from worker.video import probe_video, read_frames, segment
@@ -151,8 +152,8 @@ def animate(
         warnings += mesh.warnings
         probe_video(video_path)  # refuse a bad video before the model is loaded
 
-    runner = runner or get_runner(params.preset, params.device)
-    cfg = runner.cfg
+    # Frames and framing come from the preset; the model itself is loaded only once the inputs passed.
+    cfg = runner.cfg if runner is not None else preset(params.preset)
     T, S = cfg.T, cfg.image_size
 
     with clock.stage("decode_video"):
@@ -176,6 +177,7 @@ def animate(
             sil = np.concatenate([sil, np.repeat(sil[-1:], T - sil.shape[0], axis=0)])
 
     with clock.stage("model"):
+        runner = runner or get_runner(params.preset, params.device)
         rot = yaw_matrix(-params.view)  # into the model's frame: the video camera becomes the front camera
         centre = mesh.welded_vertices.mean(axis=0)
         cond = (mesh.welded_vertices - centre) @ rot.T + centre
@@ -245,12 +247,15 @@ def animate(
                 "bytes_per_vertex_frame": stats.bytes_per_vertex_frame,
             },
             "silhouette_iou": {"per_frame": [round(float(x), 4) for x in iou], "mean": float(np.mean(iou))},
-            "timings_s": {**clock.timings, **{f"model.{k}": round(v, 4) for k, v in model_out.timings.items()}},
+            "timings_s": {},
             "warnings": warnings,
             "environment": {"python": platform.python_version(), "machine": platform.machine()},
         }
-        paths.report.parent.mkdir(parents=True, exist_ok=True)
-        paths.report.write_text(json.dumps(report, indent=2))
+    report["timings_s"] = {**clock.timings, **{f"model.{k}": round(v, 4) for k, v in model_out.timings.items()}}
+    paths.report.parent.mkdir(parents=True, exist_ok=True)
+    tmp = paths.report.with_name(paths.report.name + ".tmp")
+    tmp.write_text(json.dumps(report, indent=2))
+    tmp.replace(paths.report)
     return Result(paths=paths, report=report, frames=frames, times=times, frames_no_jump=frames_nj)
 
 

@@ -72,6 +72,28 @@ class ModelRunner:
             b.config, b.vae, b.dit, b.video_encoder, b.stats, device, autocast_bf16=b.config.dit_autocast_bf16
         )
 
+    @classmethod
+    def untrained(cls, preset_name: str = "small", seed: int = 0, device: str = "cpu") -> ModelRunner:
+        """The preset's architecture with freshly initialised weights and identity latent statistics.
+
+        For timing and for tests of the job's plumbing only: its animations are meaningless.
+        """
+        from model.config import preset
+        from model.dit import dit_from_config
+        from model.vae import vae_from_config
+        from model.video.silhouette_encoder import SilhouetteEncoder, silhouette_encoder_config
+
+        torch.manual_seed(seed)
+        cfg = preset(preset_name)
+        encoder = SilhouetteEncoder(silhouette_encoder_config(cfg)).eval()
+        stats = LatentStats.identity(cfg.vae.latent_dim, cfg.vae.latent_dim_x1)
+        vae, dit = vae_from_config(cfg), dit_from_config(cfg)
+        with torch.no_grad():  # zero-initialised output layers would make every output ignore the sample
+            for module in (vae, dit, encoder):
+                for p in module.parameters():
+                    p.add_(0.02 * torch.randn_like(p))
+        return cls(cfg, vae, dit, encoder, stats, device)
+
     @torch.no_grad()
     def animate(
         self,
