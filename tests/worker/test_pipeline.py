@@ -7,7 +7,6 @@ here the networks' weights do not matter, only what the pipeline does with input
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
