@@ -557,13 +557,31 @@ class AnimatedAsset:
                     lo, hi = min(lo, float(times.min())), max(hi, float(times.max()))
         return (0.0, 0.0) if lo > hi else (lo, hi)
 
-    def vertices_at(self, t: float, *, animation: int = 0) -> np.ndarray:
-        """(N, 3) world vertices at time ``t`` in load order (rest pose when the file has no animation)."""
+    def vertices_at(
+        self, t: float, *, animation: int = 0, pose_offsets: dict[int, np.ndarray] | None = None
+    ) -> np.ndarray:
+        """(N, 3) world vertices at time ``t`` in load order (rest pose when the file has no animation).
+
+        ``pose_offsets`` maps node indices to extra (3, 3) rotations applied in the node's local frame
+        after its animated TRS (``local @ R``): re-posing for data augmentation.
+        """
         with _malformed_as_invalid():
             weights, local = evaluate_channels(self.document, t, animation=animation)
+            if pose_offsets:
+                nodes = self.document.json.get("nodes", [])
+                for ni, rot in pose_offsets.items():
+                    m = np.eye(4)
+                    m[:3, :3] = rot
+                    local[ni] = (local[ni] if ni in local else node_local_matrix(nodes[ni])) @ m
             vertices, _, _, _ = _collect(
                 self.document, max_vertices=10**9, weights_override=weights, local_override=local
             )
+        return vertices
+
+    def rest_vertices(self) -> np.ndarray:
+        """(N, 3) world vertices of the file's default pose (every node at its own TRS, default morph weights)."""
+        with _malformed_as_invalid():
+            vertices, _, _, _ = _collect(self.document, max_vertices=10**9)
         return vertices
 
 

@@ -43,7 +43,7 @@ class GenerateConfig:
     n_frames: int = 64  # T
     size: int = 128  # S
     fps: float = 30.0
-    oversample: int = 4  # render at oversample·S, then frame down (model.silhouette recipe)
+    oversample: int = 2  # render at oversample·S, then frame down (model.silhouette recipe); docs/data.md
     shard_size: int = 128
     yaw_deg: float = 20.0  # the subject turns by U(-yaw, yaw) in the video
     mix: dict[str, float] = field(default_factory=dict)  # source name -> share; empty: default_mix()

@@ -26,7 +26,8 @@ def yaw_sequence(seq: np.ndarray, yaw_deg: float) -> np.ndarray:
     """Rotate (T, N, 3) by ``yaw_deg`` about the vertical axis through the first frame's centroid."""
     c = seq[0].mean(axis=0)
     R = rot_y(np.radians(yaw_deg))
-    return (seq - c) @ R.T + c
+    flat = (seq - c).reshape(-1, 3) @ R.T  # one (T·N, 3) product: stacked 3x3 products are slow in numpy
+    return flat.reshape(seq.shape) + c
 
 
 def render_clip_silhouettes(
