@@ -326,3 +326,12 @@ def render_framed_silhouettes(
     r = int(size) * int(oversample)
     cam = fit_camera(seq, yfov_deg=yfov_deg, fill=fill, size=(r, r))
     return frame(render_silhouettes(seq, faces, cam), size)
+
+
+def silhouette_iou(a: np.ndarray, b: np.ndarray, threshold: float = FOREGROUND_THRESHOLD) -> np.ndarray:
+    """Per-frame IoU of two mask stacks (T, H, W) binarised at ``threshold``; empty against empty counts as 1."""
+    a = np.asarray(a) > threshold
+    b = np.asarray(b) > threshold
+    inter = (a & b).sum(axis=(-2, -1))
+    union = (a | b).sum(axis=(-2, -1))
+    return np.where(union > 0, inter / np.maximum(union, 1), 1.0)

@@ -115,8 +115,9 @@ def evaluate(
 ) -> None:
     """Run the pipeline on every clip and write a markdown table, per-clip PNG strips and a JSON summary."""
     import numpy as np
+    import torch
 
-    from model.metrics import eucd_per_frame
+    from model.train.metrics import eucd_per_frame
     from worker.pipeline import OutputPaths, get_runner
     from worker.pipeline import animate as run
 
@@ -132,9 +133,13 @@ def evaluate(
         T = min(len(res.frames), gt["seq"].shape[0])
         rest = gt["rest"].astype(np.float64)
         seq = gt["seq"][:T].astype(np.float64)
-        e = eucd_per_frame(res.frames[:T], seq, rest)
-        e_static = eucd_per_frame(np.repeat(rest[None], T, axis=0), seq, rest)
-        e_nj = eucd_per_frame(res.frames_no_jump[:T], seq, rest)
+        def per_frame(pred: np.ndarray, seq: np.ndarray = seq, rest: np.ndarray = rest) -> np.ndarray:
+            t = [torch.as_tensor(np.asarray(x, dtype=np.float64))[None] for x in (pred, seq, rest)]
+            return eucd_per_frame(*t)[0].numpy()
+
+        e = per_frame(res.frames[:T])
+        e_static = per_frame(np.repeat(rest[None], T, axis=0))
+        e_nj = per_frame(res.frames_no_jump[:T])
         row = {
             "clip": clip.name,
             "eucd": float(e.mean()),

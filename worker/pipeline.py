@@ -267,7 +267,6 @@ def _unique_frames(indices: np.ndarray) -> np.ndarray:
 
 def _silhouette_iou(seq: np.ndarray, faces: np.ndarray, video_masks: np.ndarray, size: int) -> np.ndarray:
     """Per-frame IoU of the result's framed silhouettes against the video's framed masks (both > 0.5)."""
-    from model.metrics import silhouette_iou
-    from model.silhouette import render_framed_silhouettes
+    from model.silhouette import render_framed_silhouettes, silhouette_iou
 
     return silhouette_iou(render_framed_silhouettes(seq, faces, size).masks, video_masks)
