@@ -24,14 +24,15 @@ ENGINE_MAX_VERTICES = 600  # shard clips above this are decimated for CPU traini
 
 
 def iter_clips(
-    spec: str, split: str, limit: int | None = None, frames: int = 64, image_size: int = 128
+    spec: str, split: str, limit: int | None = None, frames: int = 64, image_size: int = 128, start: int = 0
 ) -> Iterator[Clip]:
-    """Clips of ``split`` from a data spec (at most ``limit``; toy clips of ``frames`` × ``image_size``²)."""
+    """Clips ``start``, ``start+1``, … (up to index ``limit``) of ``split`` from a data spec; toy and
+    interim clips are made with ``frames`` frames of ``image_size``² silhouettes."""
     if spec == "toy" or spec.startswith("toy:"):
         base = int(spec.split(":", 1)[1]) if ":" in spec else 0
         n = 64 if limit is None else limit
         off = TOY_VAL_OFFSET if split == "val" else 0
-        for i in range(n):
+        for i in range(start, n):
             yield toy_clip(base + off + i, frames=frames, image_size=image_size)
         return
     if spec == "interim" or spec.startswith("interim:"):
@@ -39,10 +40,10 @@ def iter_clips(
 
         base = int(spec.split(":", 1)[1]) if ":" in spec else 0
         off = {"train": 0, "val": INTERIM_OFFSETS[0], "test": INTERIM_OFFSETS[1]}[split]
-        for i in range(256 if limit is None else limit):
+        for i in range(start, 256 if limit is None else limit):
             yield interim_clip(base + off + i, frames=frames, image_size=image_size)
         return
-    yield from _engine_clips(Path(spec), split, limit)
+    yield from _engine_clips(Path(spec), split, limit, start)
 
 
 def _shard_paths(root: Path, split: str) -> list[Path]:
@@ -53,7 +54,9 @@ def _shard_paths(root: Path, split: str) -> list[Path]:
     raise FileNotFoundError(f"no shard-*.safetensors under {root / split} or {root}")
 
 
-def _engine_clips(root: Path, split: str, limit: int | None, max_vertices: int = ENGINE_MAX_VERTICES):
+def _engine_clips(
+    root: Path, split: str, limit: int | None, start: int = 0, max_vertices: int = ENGINE_MAX_VERTICES
+) -> Iterator[Clip]:
     """Clips of the synthetic data engine's shards (``root/<split>/shard-*.safetensors``, else ``root``),
     decimated by vertex clustering on the condition mesh when larger than ``max_vertices``."""
     from safetensors import safe_open
@@ -70,6 +73,9 @@ def _engine_clips(root: Path, split: str, limit: int | None, max_vertices: int =
             for i in range(int(header["count"])):
                 if limit is not None and k >= limit:
                     return
+                if k < start:
+                    k += 1
+                    continue
                 c = read_sample(f, header, i)
                 cond, seq = np.asarray(c["cond"], np.float32), np.asarray(c["seq"], np.float32)
                 faces = np.asarray(c["faces"], np.int64)
@@ -107,15 +113,23 @@ def prepared_split(
     spec: str, split: str, cfg: ModelConfig, pool: int, cache_dir: str | Path | None = None,
     limit: int | None = None, progress: bool = True,
 ) -> list[PreparedClip]:
-    """Prepared clips of a split, cached as ``<cache_dir>/prepared_<split>.pt`` (reused when it exists)."""
+    """Prepared clips of a split, cached as ``<cache_dir>/prepared_<split>.pt``.
+
+    A cache holding fewer clips than ``limit`` is extended with the split's next clips (the clips of a
+    split are a fixed sequence), so a later stage may ask for more data than an earlier one.
+    """
     cache = None if cache_dir is None else Path(cache_dir) / f"prepared_{split}.pt"
+    items: list[PreparedClip] = []
     if cache is not None and cache.is_file():
         items = _unpack(torch.load(str(cache), weights_only=True))
-        return items if limit is None else items[:limit]
-    clips = iter_clips(spec, split, limit, cfg.T, cfg.image_size)
-    items = [prepare_clip(c, cfg, pool)
-             for c in tqdm(clips, desc=f"prepare {split}", disable=not progress)]
+        if limit is None or len(items) >= limit:
+            return items if limit is None else items[:limit]
+    clips = iter_clips(spec, split, limit, cfg.T, cfg.image_size, start=len(items))
+    items += [prepare_clip(c, cfg, pool) for c in tqdm(clips, desc=f"prepare {split}", disable=not progress,
+                                                       initial=len(items), total=limit)]
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
-        torch.save(_pack(items), str(cache))
+        tmp = cache.with_suffix(".tmp")
+        torch.save(_pack(items), str(tmp))
+        tmp.replace(cache)
     return items

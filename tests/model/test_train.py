@@ -321,3 +321,16 @@ def _write_shard(shards, path, samples, t, s):
     header = {"format": shards.FORMAT, "n_frames": t, "size": s, "count": len(samples),
               "samples": [x.meta for x in samples]}
     save_file(tensors, str(path), metadata={"rdmesh": json.dumps(header)})
+
+
+def test_prepared_cache_is_reused_and_extended(tmp_path):
+    from model.train.sources import TOY_VAL_OFFSET, prepared_split
+
+    cfg = tiny_config()
+    two = prepared_split("toy", "val", cfg, 2, tmp_path, limit=2, progress=False)
+    again = prepared_split("not-read-when-cached", "val", cfg, 2, tmp_path, limit=2, progress=False)
+    assert [c.name for c in again] == [c.name for c in two] == [f"toy{TOY_VAL_OFFSET + i}" for i in range(2)]
+    three = prepared_split("toy", "val", cfg, 2, tmp_path, limit=3, progress=False)
+    assert [c.name for c in three] == [f"toy{TOY_VAL_OFFSET + i}" for i in range(3)]
+    assert torch.equal(three[0].pc, two[0].pc)
+    assert len(prepared_split("toy", "val", cfg, 2, tmp_path, progress=False)) == 3
