@@ -80,7 +80,8 @@ async def _send_413(send: Callable, path: str, cap: int, declared: int | None) -
         f" (Content-Length {declared})" if declared else ""
     )
     body = json.dumps(
-        problem_body("payload_too_large", 413, "request_too_large", detail, path, limit_bytes=cap)
+        problem_body("payload_too_large", 413, "request_too_large", detail, path, limit_bytes=cap),
+        separators=(",", ":"),
     )
     data = body.encode()
     await send(

@@ -19,7 +19,9 @@ def test_healthz() -> None:
 
 
 def test_openapi_yaml_in_sync() -> None:
-    assert (ROOT / "openapi.yaml").read_text() == openapi_yaml(), "run: python -m service.openapi > openapi.yaml"
+    assert (ROOT / "openapi.yaml").read_text() == openapi_yaml(), (
+        "run: python -m service.openapi > openapi.yaml"
+    )
 
 
 def test_importing_the_app_does_not_import_torch() -> None:
