@@ -81,6 +81,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--vae-batch", type=int, default=4)
     ap.add_argument("--dit-batch", type=int, default=16)
+    ap.add_argument("--modes", default="fp32,bf16,bf16,fp32", help="run order (repeats expose load drift)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     cfg, enc_cfg = run_config(a.run)
@@ -90,9 +91,10 @@ def main() -> None:
                for _ in range(a.steps)]
     torch.manual_seed(0)
     vae0 = RDMeshVAE(cfg.vae)
+    modes = a.modes.split(",")
     res = {}
-    for bf16 in (False, True):
-        res[f"vae_{'bf16' if bf16 else 'fp32'}"] = summary(*run_vae(vae0, cfg, batches, bf16))
+    for i, m in enumerate(modes):
+        res[f"vae_{m}_{i}"] = summary(*run_vae(vae0, cfg, batches, m == "bf16"))
     dit0, enc0 = RDMeshDiT(cfg.dit), SilhouetteEncoder(enc_cfg)
     stats = LatentStats.identity(cfg.vae.latent_dim, cfg.vae.latent_dim_x1)
     data = []
@@ -100,8 +102,8 @@ def main() -> None:
         idx = torch.randint(len(clips), (a.dit_batch,), generator=g).tolist()
         x = stats.scale(torch.randn(a.dit_batch, cfg.num_tokens(1), cfg.vae.latent_channels, generator=g))
         data.append((x, torch.stack([clips[i].pooled for i in idx]).float() / 255.0))
-    for bf16 in (False, True):
-        res[f"dit_{'bf16' if bf16 else 'fp32'}"] = summary(*run_dit(dit0, enc0, cfg, data, bf16))
+    for i, m in enumerate(modes):
+        res[f"dit_{m}_{i}"] = summary(*run_dit(dit0, enc0, cfg, data, m == "bf16"))
     print(json.dumps(res, indent=1))
 
 

@@ -32,6 +32,25 @@ def _threads(n: int) -> None:
     torch.set_num_threads(n)
 
 
+@train_app.command("prepare")
+def prepare_cmd(
+    data: DataOpt,
+    run: RunOpt = Path("runs/small"),
+    split: str = "train",
+    clips: int = 256,
+    threads: int = 2,
+) -> None:
+    """Generate / read and prepare a split once, into the run's cache (later stages reuse it)."""
+    _threads(threads)
+    from model.train.pipeline import run_config
+    from model.train.sources import prepared_split
+
+    cfg, enc = run_config(run)
+    items = prepared_split(data, split, cfg, enc.pool, run, clips)
+    n = [it.n_vertices for it in items]
+    typer.echo(f"{split}: {len(items)} clips, vertices {min(n)}..{max(n)} (mean {sum(n) / len(n):.0f})")
+
+
 @train_app.command("vae")
 def vae_cmd(
     data: DataOpt,
@@ -43,6 +62,7 @@ def vae_cmd(
     val_every: int = 250,
     minutes: Annotated[float | None, typer.Option(help="stop after this many minutes (resumable)")] = None,
     bf16: bool = False,
+    sample_posterior: Annotated[bool, typer.Option(help="decode posterior samples (else the means)")] = True,
     seed: int = 0,
     threads: int = 2,
     train_clips: NTrain = None,
@@ -53,14 +73,23 @@ def vae_cmd(
     from model.train.pipeline import stage_vae
     from model.train.vae_trainer import VAETrainConfig
 
-    tc = VAETrainConfig(steps=steps, batch_size=batch, lr=lr, warmup=warmup, val_every=val_every,
-                        max_minutes=minutes, bf16=bf16, seed=seed)
+    tc = VAETrainConfig(
+        steps=steps,
+        batch_size=batch,
+        lr=lr,
+        warmup=warmup,
+        val_every=val_every,
+        max_minutes=minutes,
+        bf16=bf16,
+        seed=seed,
+    )
     stage_vae(run, data, tc, train_clips, val_clips)
 
 
 @train_app.command("latents")
-def latents_cmd(data: DataOpt, run: RunOpt = Path("runs/small"), threads: int = 2,
-                train_clips: NTrain = None, val_clips: NVal = 32) -> None:
+def latents_cmd(
+    data: DataOpt, run: RunOpt = Path("runs/small"), threads: int = 2, train_clips: NTrain = None, val_clips: NVal = 32
+) -> None:
     """Extract the latents of both splits with the best VAE and compute their statistics."""
     _threads(threads)
     from model.train.pipeline import stage_latents
@@ -90,8 +119,17 @@ def dit_cmd(
     from model.train.dit_trainer import DiTTrainConfig
     from model.train.pipeline import stage_dit
 
-    tc = DiTTrainConfig(steps=steps, batch_size=batch, lr=lr, warmup=warmup, val_every=val_every,
-                        val_gen_clips=val_gen_clips, max_minutes=minutes, bf16=bf16, seed=seed)
+    tc = DiTTrainConfig(
+        steps=steps,
+        batch_size=batch,
+        lr=lr,
+        warmup=warmup,
+        val_every=val_every,
+        val_gen_clips=val_gen_clips,
+        max_minutes=minutes,
+        bf16=bf16,
+        seed=seed,
+    )
     stage_dit(run, data, tc, train_clips, val_clips)
 
 
@@ -134,9 +172,15 @@ def eval_cmd(
     bundle = load_bundle(weights or BUNDLED_SMALL)
     items = prepared_split(data, split, bundle.config, bundle.video_config.pool, cache, clips)
     res = evaluate_bundle(bundle, items, batch_size=batch, steps=steps, guidance_scale=guidance, seed=seed)
-    res.update({"weights": str(weights or BUNDLED_SMALL), "data": data, "split": split,
-                "steps": steps or bundle.config.sampler.steps,
-                "guidance": bundle.config.sampler.guidance_scale if guidance is None else guidance})
+    res.update(
+        {
+            "weights": str(weights or BUNDLED_SMALL),
+            "data": data,
+            "split": split,
+            "steps": steps or bundle.config.sampler.steps,
+            "guidance": bundle.config.sampler.guidance_scale if guidance is None else guidance,
+        }
+    )
     text = json.dumps(res, indent=1)
     typer.echo(text)
     if out is not None:

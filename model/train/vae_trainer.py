@@ -38,6 +38,10 @@ class VAETrainConfig:
     grad_clip: float = 1.0
     alpha_recon_x1: float = 1.0  # weight of the jump term (the release trains with 0.1)
     alpha_kl: float = 1e-6
+    # Decode posterior samples (the release) or the means (a deterministic auto-encoder with the KL as a
+    # weak pull on the means). With KL weight 1e-6 and a short schedule, sampling let the posterior
+    # std grow to ~20 while the decoder learned to ignore x1/xt (measured, model/weights/README.md).
+    sample_posterior: bool = True
     val_every: int = 250
     ckpt_every: int = 50
     bf16: bool = False
@@ -55,7 +59,7 @@ def vae_step_loss(vae: RDMeshVAE, cfg: ModelConfig, batch: Batch, tc: VAETrainCo
     """Forward one batch (posterior sampled) and return :func:`model.vae.vae_loss`'s dict."""
     k = cfg.num_tokens(int(batch.valid_mask.sum(-1).max()))
     with autocast(tc.bf16):
-        out = vae(batch.pc, batch.valid_mask, batch.graph, k)
+        out = vae(batch.pc, batch.valid_mask, batch.graph, k, sample_posterior=tc.sample_posterior)
     out = {key: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for key, v in out.items()}
     return vae_loss(
         batch.pc, batch.valid_mask, out, alpha_recon_x1=tc.alpha_recon_x1, alpha_kl=tc.alpha_kl
