@@ -55,9 +55,8 @@ def _strip_animations(path: str) -> str:
     raw += b" " * (-len(raw) % 4)
     rest = data[20 + jlen :]
     out = struct.pack("<4sII", b"glTF", 2, 12 + 8 + len(raw) + len(rest)) + struct.pack("<II", len(raw), 0x4E4F534A)
-    tmp = tempfile.NamedTemporaryFile(suffix=".glb", delete=False)
-    tmp.write(out + raw + rest)
-    tmp.close()
+    with tempfile.NamedTemporaryFile(suffix=".glb", delete=False) as tmp:
+        tmp.write(out + raw + rest)
     return tmp.name
 
 
@@ -264,7 +263,8 @@ def _compare(npz: str, json_out: str | None, fixture: str | None = None) -> int:
         matched = _errors.matched
         with _blender_quaternion_interpolation():
             err_nlerp, _, _ = _errors(a, ai, times, theirs, match)
-        if fixture is not None and len(times) - nb >= 4 and sum(1 for f in fix_index if f["file"] == Path(item["file"]).name) < 2:
+        same_file = sum(1 for f in fix_index if f["file"] == Path(item["file"]).name)
+        if fixture is not None and len(times) - nb >= 4 and same_file < 2:
             n = err.shape[1]
             verts = np.sort(pick.choice(n, size=min(128, n), replace=False))
             kt = np.arange(nb, len(times))[:: max(1, (len(times) - nb) // 4)][:4]

@@ -457,7 +457,7 @@ class RealAssetSource:
 
     def _asset(self, row: dict[str, Any]) -> BakedAsset:
         if row["id"] not in self._cache:
-            if len(self._cache) > 24:  # keep memory bounded
+            if len(self._cache) >= 64:  # keep memory bounded
                 self._cache.pop(next(iter(self._cache)))
             self._cache[row["id"]] = BakedAsset(Path(self.root) / row["file"], row["facing_yaw"], self.max_vertices)
         return self._cache[row["id"]]
@@ -507,7 +507,8 @@ class RealAssetSource:
             all_t = times if t_cond is None else np.append(times, t_cond)
             offsets = self._offsets(baked, rng, all_t) if repose else None
             if other is not None:
-                seq = baked.frames(c["index"], times, None if offsets is None else {k: v[:-1] for k, v in offsets.items()})
+                head = None if offsets is None else {k: v[:-1] for k, v in offsets.items()}
+                seq = baked.frames(c["index"], times, head)
                 cond = baked.frames(other["index"], np.array([t_cond]),
                                     None if offsets is None else {k: v[-1:] for k, v in offsets.items()})[0]
             else:

@@ -26,6 +26,8 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
+from worker.cli_data import data_app
+app.add_typer(data_app, name="data")
 app.add_typer(train_app, name="train")
 
 

@@ -173,6 +173,7 @@ def limit_threads(n: int = 1) -> None:
     Generation runs one process per core; OpenBLAS's own threads then only fight the other
     processes (the framing matmuls got 5x slower on a loaded 2-core machine with them).
     """
+    import contextlib
     import ctypes
     import glob
     import os
@@ -182,10 +183,8 @@ def limit_threads(n: int = 1) -> None:
     numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))
     libs = glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs", "libscipy_openblas*.so*"))
     for lib in libs:
-        try:
+        with contextlib.suppress(OSError, AttributeError):
             ctypes.CDLL(lib).scipy_openblas_set_num_threads64_(ctypes.c_int(n))
-        except (OSError, AttributeError):
-            pass
 
 
 def _init_worker(factory: SourceFactory, queue: Any, threads: int) -> None:
@@ -234,7 +233,7 @@ def generate(
         queue = ctx.Queue()
         with ctx.Pool(jobs, initializer=_init_worker, initargs=(factory, queue, 1)) as pool:
             pending = pool.imap_unordered(_run_shard, [(k, cfg, str(out_dir)) for k in todo])
-            for k, n, rejected in _drain(pending, queue, progress, len(todo)):
+            for _k, n, rejected in _drain(pending, queue, progress, len(todo)):
                 report.clips += n
                 report.shards_made += 1
                 report.rejected.update(rejected)
@@ -248,12 +247,17 @@ def _drain(results: Iterator, queue: Any, progress: Callable[[int], None] | None
     import threading
 
     done: list = []
+    errors: list[BaseException] = []
     finished = threading.Event()
 
     def collect() -> None:
-        for r in results:
-            done.append(r)
-        finished.set()
+        try:
+            for r in results:
+                done.append(r)
+        except BaseException as exc:  # a worker's exception: re-raised in the caller's thread
+            errors.append(exc)
+        finally:
+            finished.set()
 
     th = threading.Thread(target=collect, daemon=True)
     th.start()
@@ -268,6 +272,8 @@ def _drain(results: Iterator, queue: Any, progress: Callable[[int], None] | None
         while yielded < len(done):
             yield done[yielded]
             yielded += 1
+        if errors:
+            raise errors[0]
         if finished.is_set() and yielded >= len(done) and yielded < n:
             break
     th.join()

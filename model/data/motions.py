@@ -364,7 +364,7 @@ def _hinge(subject: Subject, rng: np.random.Generator) -> Motion:
     dur = rng.uniform(0.4, 1.4, size=n_keys)
     key_t = np.concatenate([[0.0], np.cumsum(dur)]) - rng.uniform(0, 1.0)
     vals = {}
-    for name, axis, sgn in hinges:
+    for name, axis, _sgn in hinges:
         j = sk.index(name)
         lo, hi = sk.limits[j, axis]
         v = rng.uniform(lo, hi, size=n_keys + 1)

@@ -75,7 +75,8 @@ def axis_angle_matrix(rotvec: np.ndarray) -> np.ndarray:
     k = r / np.where(theta > 1e-12, theta, 1.0)
     kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
     zero = np.zeros_like(kx)
-    K = np.stack([np.stack([zero, -kz, ky], -1), np.stack([kz, zero, -kx], -1), np.stack([-ky, kx, zero], -1)], -2)
+    K = np.stack([np.stack([zero, -kz, ky], -1), np.stack([kz, zero, -kx], -1),
+                  np.stack([-ky, kx, zero], -1)], -2)
     s = np.sin(theta)[..., None]
     c = np.cos(theta)[..., None]
     eye = np.broadcast_to(np.eye(3), K.shape)
@@ -137,7 +138,8 @@ class SkeletonBuilder:
         group: str | None = None,
         direction: np.ndarray | tuple[float, float, float] | None = None,
     ) -> int:
-        """``limits_deg``: per angle (flex, abduct, twist) a symmetric half-range or a (lo, hi) pair, degrees; ``direction``: the bone direction when the joint has no child (else joint -> first child)."""
+        """``limits_deg``: per angle (flex, abduct, twist) a symmetric half-range or a (lo, hi) pair, degrees;
+        ``direction``: the bone direction when the joint has no child (else joint -> first child)."""
         if parent >= len(self.names):
             raise ValueError("a parent must be added before its children")
         lim = np.array([(-abs(float(c)), abs(float(c))) if np.ndim(c) == 0 else (float(c[0]), float(c[1]))
@@ -186,10 +188,7 @@ def _anatomical_axes(d: np.ndarray, position: np.ndarray) -> np.ndarray:
     abd = np.cross(d, flex)
     abd /= np.linalg.norm(abd)
     motion = np.cross(abd, d)  # where a small positive abduction moves the bone's tip
-    if abs(d[0]) > 0.5:
-        want = y
-    else:
-        want = np.array([1.0 if position[0] >= 0 else -1.0, 0.0, 0.0])
+    want = y if abs(d[0]) > 0.5 else np.array([1.0 if position[0] >= 0 else -1.0, 0.0, 0.0])
     if motion @ want < 0:
         abd = -abd
     return np.stack([flex, abd, d])
@@ -251,7 +250,9 @@ def _lbs(out, verts, jidx, wts, G):
             out[t, n, 2] = az
 
 
-def linear_blend_skinning(vertices: np.ndarray, joint_idx: np.ndarray, weights: np.ndarray, G: np.ndarray) -> np.ndarray:
+def linear_blend_skinning(
+    vertices: np.ndarray, joint_idx: np.ndarray, weights: np.ndarray, G: np.ndarray
+) -> np.ndarray:
     """vertices (N, 3) rest; joint_idx / weights (N, K) (weights sum to 1); G (T, J, 3, 4) -> (T, N, 3)."""
     out = np.empty((G.shape[0], vertices.shape[0], 3))
     _lbs(out, np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(joint_idx, dtype=np.int64),

@@ -45,7 +45,9 @@ def shard_name(index: int) -> str:
     return f"shard-{index:05d}.safetensors"
 
 
-def write_shard(path: Path, samples: list[Sample], n_frames: int, size: int, extra: dict[str, Any] | None = None) -> None:
+def write_shard(
+    path: Path, samples: list[Sample], n_frames: int, size: int, extra: dict[str, Any] | None = None
+) -> None:
     """Write ``samples`` to ``path`` atomically (a temporary file renamed into place)."""
     nv = [s.cond.shape[0] for s in samples]
     nf = [s.faces.shape[0] for s in samples]
@@ -54,7 +56,7 @@ def write_shard(path: Path, samples: list[Sample], n_frames: int, size: int, ext
         "cond": np.concatenate([s.cond.astype(np.float32) for s in samples]),
         "seq": np.concatenate([np.ascontiguousarray(s.seq.astype(np.float16).transpose(1, 0, 2)) for s in samples]),
         "faces": np.concatenate([s.faces.astype(np.int32) for s in samples]),
-        "masks": np.frombuffer(b"".join(s.masks), dtype=np.uint8).copy(),
+        "masks": np.frombuffer(b"".join(x.masks for x in samples), dtype=np.uint8).copy(),
         "vertex_offsets": np.concatenate([[0], np.cumsum(nv)]).astype(np.int64),
         "face_offsets": np.concatenate([[0], np.cumsum(nf)]).astype(np.int64),
         "mask_offsets": np.concatenate([[0], np.cumsum(nm)]).astype(np.int64),

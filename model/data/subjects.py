@@ -550,6 +550,10 @@ def build_subject(
     v, f = mesh_primitives(body.prims, blend, target_vertices, max_vertices=max_vertices, min_vertices=min_vertices)
     sk = body.sk.build()
     jidx, w = skin_weights(body.prims, v, sk.n_joints, tau)
+    drop = float(v[:, 1].min())
+    if drop < 0:  # long legs or tentacles reach below the ground: stand the subject on y = 0
+        v = v - [0.0, drop, 0.0]
+        sk.rest = sk.rest - [0.0, drop, 0.0]
     params = dict(body.params)
     params.setdefault("extent", float(np.ptp(v, axis=0).max()))
     return Subject(family=family, kind=kind, vertices=v, faces=f, skeleton=sk, joint_idx=jidx, weights=w,
