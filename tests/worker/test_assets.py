@@ -116,3 +116,27 @@ def test_survey_and_source_on_a_few_assets(tmp_path):
             assert np.isfinite(clip.seq).all() and clip.faces.max() < clip.cond.shape[0]
             kinds.add(clip.condition)
     assert len(kinds) >= 2
+
+
+def test_cli_generate_resume_and_preview(tmp_path):
+    """``rdmesh data generate`` (procedural only) then ``rdmesh data preview``, through the CLI."""
+    from typer.testing import CliRunner
+
+    from worker.cli import app
+
+    runner = CliRunner()
+    out = tmp_path / "ds"
+    args = ["data", "generate", "--count", "2", "--out", str(out), "--seed", "4", "--real-share", "0",
+            "--shard-size", "1"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "throughput: 2 clips in" in res.output and "clips/s" in res.output
+    assert sorted(p.name for p in out.glob("shard-*")) == ["shard-00000.safetensors", "shard-00001.safetensors"]
+    again = runner.invoke(app, args)
+    assert again.exit_code == 0 and "0 made, 2 kept" in again.output
+    res = runner.invoke(app, ["data", "preview", str(out), "--per-group", "1"])
+    assert res.exit_code == 0, res.output
+    stats = json.loads((out / "preview" / "stats.json").read_text())
+    assert stats["samples"] == 2 and stats["sheets"]
+    bad = runner.invoke(app, ["data", "preview", str(tmp_path / "missing")])
+    assert bad.exit_code == 2 and "error[" in bad.output
