@@ -27,11 +27,12 @@ T="--threads $THREADS"
 
 "$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split val --clips "$N_VAL" $T
 "$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split train --clips "$N_TRAIN" $T
+"$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split test --clips "$N_TEST" $T
 "$BIN/rdmesh" train vae --data "$DATA" --run "$RUN" --steps "$VAE_STEPS" --minutes "$VAE_MIN" \
-    --train-clips "$N_TRAIN" --val-clips "$N_VAL" $T
+    --no-sample-posterior --train-clips "$N_TRAIN" --val-clips "$N_VAL" $T
 "$BIN/rdmesh" train latents --data "$DATA" --run "$RUN" --train-clips "$N_TRAIN" --val-clips "$N_VAL" $T
 "$BIN/rdmesh" train dit --data "$DATA" --run "$RUN" --steps "$DIT_STEPS" --minutes "$DIT_MIN" \
     --train-clips "$N_TRAIN" --val-clips "$N_VAL" $T
 "$BIN/rdmesh" train bundle --run "$RUN" -o "$OUT"
 "$BIN/rdmesh" train eval --data "$DATA" --split test --clips "$N_TEST" --weights "$OUT" \
-    --cache "$RUN/test" -o "$RUN/eval.json" $T
+    --cache "$RUN" -o "$RUN/eval.json" $T

@@ -47,6 +47,8 @@ def iter_clips(
 
 
 def _shard_paths(root: Path, split: str) -> list[Path]:
+    """Shards of ``root/<split>/``, else of ``root`` itself: a flat dataset directory is taken whole as
+    whichever split is asked for (pass a separately generated directory for held-out evaluation)."""
     for d in (root / split, root):
         paths = sorted(d.glob("shard-*.safetensors"))
         if paths:
