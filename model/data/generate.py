@@ -80,10 +80,22 @@ class GenerateReport:
     shards_kept: int = 0
     rejected: Counter = field(default_factory=Counter)
     seconds: float = 0.0
+    cpu_seconds: float = 0.0  # this process and its finished workers (user + system)
 
     @property
     def clips_per_second(self) -> float:
         return self.clips / self.seconds if self.seconds > 0 else 0.0
+
+    @property
+    def cpu_per_clip(self) -> float:
+        return self.cpu_seconds / self.clips if self.clips else 0.0
+
+
+def _cpu_seconds() -> float:
+    import resource
+
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 # ------------------------------------------------------------------------------------------------
@@ -218,6 +230,7 @@ def generate(
         else:
             todo.append(k)
     t0 = time.perf_counter()
+    c0 = _cpu_seconds()
     if not todo:
         return report
     if jobs <= 1:
@@ -238,6 +251,7 @@ def generate(
                 report.shards_made += 1
                 report.rejected.update(rejected)
     report.seconds = time.perf_counter() - t0
+    report.cpu_seconds = _cpu_seconds() - c0
     return report
 
 

@@ -123,7 +123,6 @@ def test_collate_pads_with_masks(made):
     assert sum(x["cond"].shape[0] for x in loader) == 6
 
 
-@pytest.mark.slow
 def test_jobs_do_not_change_the_bytes(made, tmp_path):
     root, _ = made
     generate(tmp_path / "j", _cfg(), jobs=2)
