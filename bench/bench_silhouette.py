@@ -37,15 +37,21 @@ def torus_sequence(frames: int, n_major: int = 100, n_minor: int = 50) -> tuple[
     i10 = ((a + 1) % n_major) * n_minor + b
     i01 = a * n_minor + (b + 1) % n_minor
     i11 = ((a + 1) % n_major) * n_minor + (b + 1) % n_minor
-    faces = np.concatenate([np.stack([i00, i10, i11], -1).reshape(-1, 3),
-                            np.stack([i00, i11, i01], -1).reshape(-1, 3)]).astype(np.int32)
+    faces = np.concatenate(
+        [np.stack([i00, i10, i11], -1).reshape(-1, 3), np.stack([i00, i11, i01], -1).reshape(-1, 3)]
+    ).astype(np.int32)
     seq = []
     for t in range(frames):
         ph = 2 * np.pi * t / frames
         r_minor = 0.3 + 0.08 * np.sin(3 * u + ph)
-        p = np.stack([(1.0 + r_minor * np.cos(v)) * np.cos(u),
-                      (1.0 + r_minor * np.cos(v)) * np.sin(u),
-                      r_minor * np.sin(v) * np.ones_like(u)], -1).reshape(-1, 3)
+        p = np.stack(
+            [
+                (1.0 + r_minor * np.cos(v)) * np.cos(u),
+                (1.0 + r_minor * np.cos(v)) * np.sin(u),
+                r_minor * np.sin(v) * np.ones_like(u),
+            ],
+            -1,
+        ).reshape(-1, 3)
         ax, ay = 0.9 * np.sin(ph), ph
         rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
         ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
@@ -70,9 +76,11 @@ def main() -> None:
     numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
     seq, faces = torus_sequence(args.frames)
     cam = fit_camera(seq, size=(args.size, args.size))
-    print(f"mesh: {seq.shape[1]} vertices, {faces.shape[0]} faces; {args.frames} frames at "
-          f"{args.size}x{args.size}; numba threads {numba.get_num_threads()}; "
-          f"load average {os.getloadavg()[0]:.2f}")
+    print(
+        f"mesh: {seq.shape[1]} vertices, {faces.shape[0]} faces; {args.frames} frames at "
+        f"{args.size}x{args.size}; numba threads {numba.get_num_threads()}; "
+        f"load average {os.getloadavg()[0]:.2f}"
+    )
 
     t0 = time.perf_counter()
     masks = render_silhouettes(seq, faces, cam)  # warm-up (loads or compiles the cached kernel)
@@ -83,16 +91,20 @@ def main() -> None:
         masks = render_silhouettes(seq, faces, cam)
         times.append(time.perf_counter() - t0)
     med = statistics.median(times)
-    print(f"render_silhouettes: {args.frames / med:,.0f} frames/s (median of {args.runs}; "
-          f"best {args.frames / min(times):,.0f}, worst {args.frames / max(times):,.0f})")
+    print(
+        f"render_silhouettes: {args.frames / med:,.0f} frames/s (median of {args.runs}; "
+        f"best {args.frames / min(times):,.0f}, worst {args.frames / max(times):,.0f})"
+    )
 
     t0 = time.perf_counter()
     ref = render_silhouettes_reference(seq, faces, cam)
     t_ref = time.perf_counter() - t0
     per_frame = [iou(masks[t], ref[t]) for t in range(args.frames)]
-    print(f"IoU vs numpy cross-check: {iou(masks, ref):.6f} overall, min over frames "
-          f"{min(per_frame):.6f} (cross-check {args.frames / t_ref:,.0f} frames/s); "
-          f"pixels differing {int(((masks > 0.5) != (ref > 0.5)).sum())} of {int((ref > 0.5).sum())}")
+    print(
+        f"IoU vs numpy cross-check: {iou(masks, ref):.6f} overall, min over frames "
+        f"{min(per_frame):.6f} (cross-check {args.frames / t_ref:,.0f} frames/s); "
+        f"pixels differing {int(((masks > 0.5) != (ref > 0.5)).sum())} of {int((ref > 0.5).sum())}"
+    )
 
     times = []
     for _ in range(args.runs):
@@ -100,8 +112,10 @@ def main() -> None:
         framed = frame(masks, args.frame_size)
         times.append(time.perf_counter() - t0)
     med = statistics.median(times)
-    print(f"frame({args.frames}x{args.size}x{args.size} -> {args.frame_size}): {1e3 * med:.1f} ms "
-          f"({1e3 * med / args.frames:.3f} ms/frame); box {tuple(round(v, 2) for v in framed.box)}")
+    print(
+        f"frame({args.frames}x{args.size}x{args.size} -> {args.frame_size}): {1e3 * med:.1f} ms "
+        f"({1e3 * med / args.frames:.3f} ms/frame); box {tuple(round(v, 2) for v in framed.box)}"
+    )
 
 
 if __name__ == "__main__":
