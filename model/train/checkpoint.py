@@ -49,3 +49,9 @@ def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
     if not p.is_file():
         return []
     return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+
+
+def last_val_step(log: JSONLLogger) -> int | None:
+    """The step of the last ``val`` record of a log (None when there is none)."""
+    recs = [r for r in read_jsonl(log.path) if r.get("kind") == "val"]
+    return recs[-1]["step"] if recs else None

@@ -23,7 +23,7 @@ from model import flow
 from model.config import ModelConfig
 from model.dit import RDMeshDiT
 from model.flow import LatentStats
-from model.train.checkpoint import JSONLLogger, load_checkpoint, save_checkpoint
+from model.train.checkpoint import JSONLLogger, last_val_step, load_checkpoint, save_checkpoint
 from model.train.data import PreparedClip, collate
 from model.train.generate import generate
 from model.train.metrics import eucd, first_frame_eucd
@@ -217,6 +217,14 @@ def train_dit(
                 t_mark = time.perf_counter()
             if step % tc.ckpt_every == 0:
                 save_checkpoint(last, state())
+        if step > 0 and step % tc.val_every != 0 and step != tc.steps and last_val_step(log) != step:
+            v = validate_dit(cfg, vae, dit, encoder, stats, val_latents, val, tc.val_gen_clips, tc)
+            log.log("val", step=step, elapsed_s=round(elapsed, 1), **v)
+            score = v.get("gen_eucd", v["flow_loss"])
+            if score < best_score:
+                best_score = score
+                save_checkpoint(best, {"dit": dit.state_dict(), "encoder": encoder.state_dict(), "step": step,
+                                       "val": v})
     finally:
         save_checkpoint(last, state())
         bar.close()

@@ -18,7 +18,7 @@ import torch
 from tqdm import tqdm
 
 from model.config import ModelConfig
-from model.train.checkpoint import JSONLLogger, load_checkpoint, save_checkpoint
+from model.train.checkpoint import JSONLLogger, last_val_step, load_checkpoint, save_checkpoint
 from model.train.data import Batch, PreparedClip, collate
 from model.train.metrics import eucd
 from model.train.schedule import warmup_cosine
@@ -171,6 +171,12 @@ def train_vae(
                 t_mark = time.perf_counter()  # validation time is not training time
             if step % tc.ckpt_every == 0:
                 save_checkpoint(last, state())
+        if step > 0 and step % tc.val_every != 0 and step != tc.steps and last_val_step(log) != step:
+            v = validate_vae(vae, cfg, val, bf16=tc.bf16)  # the state this call stops at is validated too
+            log.log("val", step=step, elapsed_s=round(elapsed, 1), **v)
+            if v["eucd"] < best_score:
+                best_score = v["eucd"]
+                save_checkpoint(best, {"model": vae.state_dict(), "step": step, "val": v, "config": cfg.to_json()})
     finally:
         save_checkpoint(last, state())
         bar.close()
