@@ -25,6 +25,7 @@ paths:
       operationId: animate_animate_post
       security:
       - APIKeyHeader: []
+      - {}
       parameters:
       - name: Idempotency-Key
         in: header
@@ -112,52 +113,79 @@ paths:
                   description: AnimateParams as a JSON object (alternative to the
                     fields).
                 preset:
+                  default: small
+                  description: 'Model preset: the bundled CPU model or the paper''s.'
+                  enum:
+                  - small
+                  - official
                   type: string
-                  description: 'AnimateParams.preset as text: Model preset: the bundled
-                    CPU model or the paper''s.'
                 steps:
-                  type: string
-                  description: 'AnimateParams.steps as text: Sampler grid points;
-                    default: the preset''s.'
+                  maximum: 256
+                  minimum: 2
+                  type: integer
+                  description: 'Sampler grid points; default: the preset''s.'
                 cfg_scale:
-                  type: string
-                  description: 'AnimateParams.cfg_scale as text: Classifier-free guidance;
-                    default: preset''s.'
+                  maximum: 20.0
+                  minimum: 0.0
+                  type: number
+                  description: 'Classifier-free guidance; default: preset''s.'
                 seed:
-                  type: string
-                  description: 'AnimateParams.seed as text: Seed of every random draw:
-                    same seed, same result.'
+                  default: 0
+                  description: 'Seed of every random draw: same seed, same result.'
+                  maximum: 2147483647
+                  minimum: 0
+                  type: integer
                 start:
-                  type: string
-                  description: 'AnimateParams.start as text: Start time in the video,
-                    seconds.'
+                  default: 0.0
+                  description: Start time in the video, seconds.
+                  maximum: 3600.0
+                  minimum: 0.0
+                  type: number
                 span:
-                  type: string
-                  description: 'AnimateParams.span as text: Resample this many seconds
-                    into the model''s T frames (default: first T).'
+                  exclusiveMinimum: 0.0
+                  maximum: 3600.0
+                  type: number
+                  description: 'Resample this many seconds into the model''s T frames
+                    (default: first T).'
                 segmentation:
+                  default: auto
+                  description: How the subject is separated from the background.
+                  enum:
+                  - auto
+                  - alpha
+                  - threshold
+                  - chroma
                   type: string
-                  description: 'AnimateParams.segmentation as text: How the subject
-                    is separated from the background.'
                 chroma:
                   type: string
-                  description: 'AnimateParams.chroma as text: Background colour for
-                    segmentation=chroma (RGB).'
+                  pattern: ^\d{1,3},\d{1,3},\d{1,3}$
+                  description: Background colour for segmentation=chroma (RGB).
                 view:
-                  type: string
-                  description: 'AnimateParams.view as text: Camera yaw around the
-                    subject in degrees: 0 front, 90 its left side.'
+                  default: 0.0
+                  description: 'Camera yaw around the subject in degrees: 0 front,
+                    90 its left side.'
+                  maximum: 360.0
+                  minimum: -360.0
+                  type: number
                 device:
+                  default: cpu
+                  description: Where the model runs.
+                  enum:
+                  - cpu
+                  - cuda
+                  - auto
                   type: string
-                  description: 'AnimateParams.device as text: Where the model runs.'
                 quantize:
+                  default: float32
+                  description: Encoding of the morph targets.
+                  enum:
+                  - float32
+                  - int16
                   type: string
-                  description: 'AnimateParams.quantize as text: Encoding of the morph
-                    targets.'
                 preview:
-                  type: string
-                  description: 'AnimateParams.preview as text: Render the preview
-                    MP4.'
+                  default: true
+                  description: Render the preview MP4.
+                  type: boolean
               additionalProperties: false
   /jobs/{job_id}:
     get:
@@ -168,6 +196,7 @@ paths:
       operationId: get_job_jobs__job_id__get
       security:
       - APIKeyHeader: []
+      - {}
       parameters:
       - name: job_id
         in: path
@@ -229,6 +258,7 @@ paths:
       operationId: cancel_job_jobs__job_id__delete
       security:
       - APIKeyHeader: []
+      - {}
       parameters:
       - name: job_id
         in: path
@@ -286,6 +316,7 @@ paths:
       operationId: animation_jobs__job_id__animation_glb_get
       security:
       - APIKeyHeader: []
+      - {}
       parameters:
       - name: job_id
         in: path
@@ -369,6 +400,7 @@ paths:
       operationId: preview_jobs__job_id__preview_mp4_get
       security:
       - APIKeyHeader: []
+      - {}
       parameters:
       - name: job_id
         in: path
@@ -452,6 +484,7 @@ paths:
       operationId: report_jobs__job_id__report_json_get
       security:
       - APIKeyHeader: []
+      - {}
       parameters:
       - name: job_id
         in: path
@@ -468,15 +501,13 @@ paths:
           content:
             application/json:
               schema:
-                type: string
-                format: binary
+                type: object
         '206':
           description: Part of the file
           content:
             application/json:
               schema:
-                type: string
-                format: binary
+                type: object
         '400':
           description: Malformed request
           content:

@@ -148,6 +148,11 @@ def _document_problems(app: FastAPI) -> None:
         comps["Problem"] = Problem.model_json_schema(ref_template="#/components/schemas/{model}")
         for name in ("HTTPValidationError", "ValidationError"):
             comps.pop(name, None)
+        # API keys are optional (only when the server is configured with some): anonymous is allowed too.
+        for path in schema.get("paths", {}).values():
+            for op in path.values():
+                if isinstance(op, dict) and op.get("security") and {} not in op["security"]:
+                    op["security"] = [*op["security"], {}]
         app.openapi_schema = schema
         return schema
 

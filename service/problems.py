@@ -159,7 +159,10 @@ def install_handlers(app: FastAPI, retry_after_s: int = 10) -> None:
         code = {404: "not_found", 405: "method_not_allowed", 401: "unauthorized", 400: "bad_request"}.get(
             exc.status_code, "bad_request" if exc.status_code < 500 else "internal_error"
         )
-        p = ProblemError(code, None, str(exc.detail), status=exc.status_code, headers=dict(exc.headers or {}))
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:  # Starlette names only the first matching route's methods
+            headers["Allow"] = ", ".join(_allowed_methods(request))
+        p = ProblemError(code, None, str(exc.detail), status=exc.status_code, headers=headers)
         return problem_response(p, request.url.path)
 
     try:
@@ -186,6 +189,18 @@ def install_handlers(app: FastAPI, retry_after_s: int = 10) -> None:
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error on %s %s", request.method, request.url.path)
         return problem_response(ProblemError("internal_error", None, "unexpected error"), request.url.path)
+
+
+def _allowed_methods(request: Request) -> list[str]:
+    """Every method some route serves at this path."""
+    from starlette.routing import Match
+
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        route_methods = getattr(route, "methods", None)
+        if route_methods and route.matches(request.scope)[0] != Match.NONE:
+            methods |= set(route_methods)
+    return sorted(methods)
 
 
 def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:

@@ -97,16 +97,22 @@ class Ready(BaseModel):
     checks: dict[str, Any]
 
 
+def _form_field(spec: dict[str, Any]) -> dict[str, Any]:
+    """One AnimateParams field as a multipart text part (its JSON type; optional values may be omitted)."""
+    options = [s for s in spec.get("anyOf", [spec]) if s.get("type") != "null"]
+    base = {k: v for k, v in (options[0] if options else {"type": "string"}).items() if k != "title"}
+    if base.get("type") == "array":  # chroma: "R,G,B"
+        base = {"type": "string", "pattern": r"^\d{1,3},\d{1,3},\d{1,3}$"}
+    base["description"] = spec.get("description", "")
+    if spec.get("default") is not None:
+        base["default"] = spec["default"]
+    return base
+
+
 def multipart_request_body() -> dict[str, Any]:
     """The OpenAPI request body of ``POST /animate`` (the route streams the body itself)."""
     fields = AnimateParams.model_json_schema()["properties"]
-    text_fields = {
-        name: {
-            "type": "string",
-            "description": f"AnimateParams.{name} as text: {spec.get('description', '')}",
-        }
-        for name, spec in fields.items()
-    }
+    text_fields = {name: _form_field(spec) for name, spec in fields.items()}
     return {
         "required": True,
         "content": {

@@ -76,6 +76,8 @@ class WorkerSettings(QueueSettings):
     weights: Path | None = None
     torch_threads: int | None = None
     warmup: bool = True
+    #: Touched at every heartbeat: a container healthcheck reads its age.
+    health_file: Path | None = None
 
 
 def cancel_key(job_id: str) -> str:

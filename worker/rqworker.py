@@ -1,9 +1,11 @@
 """The RQ worker of the service (``rdmesh worker``): the model loaded once, a heartbeat, a reaper.
 
-Why a :class:`rq.SimpleWorker` subclass and not RQ's forking ``Worker`` (measured in
-``bench/bench_service.py``): the model stays loaded in the one process between jobs (no fork per
-job, no re-initialised torch thread pools, no fork-after-CUDA problem on the GPU worker), which keeps
-the overhead per job well under the 0.5 s budget. What SimpleWorker lacks we add here:
+Why a :class:`rq.SimpleWorker` subclass and not RQ's forking ``Worker`` (``bench/bench_service.py
+overhead``): the model stays loaded in the one process between jobs. Measured on 2 cores with tiny
+jobs: 33 ms of overhead per job for this worker, 91 ms for a forking worker whose parent preloads
+the model (single-threaded); with torch's OpenMP pool started in the parent, the forked work horse
+deadlocks in its first parallel op, and CUDA cannot be used after a fork at all. What SimpleWorker
+lacks we add here:
 
 - **heartbeat** — a thread refreshes the worker key, and the running job's entry in RQ's
   StartedJobRegistry with a short ``heartbeat_ttl_s`` (30 s) every ``heartbeat_interval_s`` (10 s);
@@ -111,6 +113,8 @@ class AnimationWorker(SimpleWorker):
                 execution.heartbeat(queue.started_job_registry, ttl, pipeline=p)
                 job.heartbeat(now(), ttl, pipeline=p, xx=True)
             p.execute()
+        if self.settings.health_file is not None:
+            self.settings.health_file.touch()
         if current is not None:
             self._watchdog(current)
 

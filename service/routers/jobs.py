@@ -90,7 +90,8 @@ def _download(request: Request, job_id: str, name: str, owner: str) -> FileRespo
 
 
 def _file_responses(media_type: str) -> dict:
-    content = {media_type: {"schema": {"type": "string", "format": "binary"}}}
+    body = {"type": "object"} if media_type == "application/json" else {"type": "string", "format": "binary"}
+    content = {media_type: {"schema": body}}
     return {
         200: {"description": "The file (Range requests answered with 206)", "content": content},
         206: {"description": "Part of the file", "content": content},

@@ -7,6 +7,7 @@ torn down by :meth:`Stack.close` (SIGTERM, then SIGKILL after a bound). Waits ar
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -74,10 +75,8 @@ class Proc:
 
     def signal(self, sig: int) -> None:
         if self.alive():
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.popen.pid, sig)
-            except ProcessLookupError:
-                pass
 
     def kill9(self) -> None:
         """SIGKILL the whole process group (the process and any child it started)."""
@@ -219,7 +218,7 @@ class Stack:
         return api
 
     def start_worker(self, *, warmup: bool = False, **settings: Any) -> Proc:
-        """An ``rdmesh worker`` named like its log file (RQ's ``worker_name`` of a job tells which one runs it)."""
+        """An ``rdmesh worker`` named like its log file (a job's RQ ``worker_name`` says who runs it)."""
         name = self._name("worker")
         cmd = [
             sys.executable,

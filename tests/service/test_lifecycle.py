@@ -144,7 +144,7 @@ def test_many_concurrent_jobs_all_finish(
     gaps = sorted(j["metrics"]["run_time_s"] - j["metrics"]["compute_s"] for j in final.values())
     overhead = sorted(j["metrics"]["job_overhead_s"] for j in final.values())
     print(
-        f"{n} jobs: per-job run-compute gap median {gaps[n // 2] * 1000:.1f} ms, max {gaps[-1] * 1000:.1f} ms; "
+        f"{n} jobs: run-compute gap median {gaps[n // 2] * 1000:.1f} ms, max {gaps[-1] * 1000:.1f} ms; "
         f"job-function overhead median {overhead[n // 2] * 1000:.1f} ms"
     )
     assert gaps[-1] < 0.5

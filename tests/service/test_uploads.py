@@ -206,9 +206,7 @@ def test_chunked_gigabyte_upload_is_cut_off_and_memory_stays_flat(api: Api, stac
     assert b'"code":"payload_too_large"' in data
     assert sent < 64 << 20, f"{sent} bytes went out before the 413"
     growth = peak[0] - rss0
-    print(
-        f"chunked 1 GiB upload: 413 after {sent / 2**20:.1f} MiB sent; API RSS growth {growth / 2**20:.2f} MiB"
-    )
+    print(f"chunked 1 GiB upload: 413 after {sent / 2**20:.1f} MiB sent; API RSS +{growth / 2**20:.2f} MiB")
     assert growth < 10 << 20
     assert not any((stack.storage / "uploads").iterdir()), "the partial upload was not removed"
 
