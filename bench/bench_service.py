@@ -158,8 +158,6 @@ def overhead(args: argparse.Namespace) -> None:
 
 
 def polling(args: argparse.Namespace) -> None:
-    import httpx
-
     from tests.service.stack import Stack
     from worker.rqworker import write_sample_inputs
 
@@ -176,36 +174,66 @@ def polling(args: argparse.Namespace) -> None:
                 api.submit(mesh, video, params={"steps": 2, "preview": False, "seed": i}).json()["id"]
                 for i in range(5)
             ]
-            lat: list[float] = []
-            errors = [0]
-            lock = threading.Lock()
-            end = time.monotonic() + args.seconds
-
-            def poll(k: int) -> None:
-                with httpx.Client(base_url=api.base_url, timeout=10) as c:
-                    while time.monotonic() < end:
-                        t0 = time.perf_counter()
-                        r = c.get(f"/jobs/{ids[k % len(ids)]}")
-                        dt = time.perf_counter() - t0
-                        with lock:
-                            lat.append(dt)
-                            errors[0] += r.status_code != 200
-
-            threads = [threading.Thread(target=poll, args=(k,)) for k in range(args.pollers)]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
-            lat.sort()
-            statuses = {api.job(i)["status"] for i in ids}
-            p = statistics.quantiles(lat, n=100)
-            print(
-                f"GET /jobs/{{id}}: {len(lat)} requests from {args.pollers} pollers in {args.seconds:.0f} s "
-                f"({len(lat) / args.seconds:.0f}/s), p50 {p[49] * 1000:.1f} ms, p99 {p[98] * 1000:.1f} ms, "
-                f"max {lat[-1] * 1000:.1f} ms, non-200 {errors[0]}; jobs {sorted(statuses)}"
-            )
+            for interval in (1.0, 0.0):  # each poller once a second (Retry-After: 1), then back to back
+                _poll_run(api, ids, args.pollers, args.seconds, interval)
         finally:
             stack.close()
+
+
+def _poll_run(api, ids: list[str], pollers: int, seconds: float, interval: float) -> None:
+    import httpx
+
+    lat: list[float] = []
+    errors = [0]
+    lock = threading.Lock()
+    start = time.monotonic() + 1.0  # the first second (threads and connections starting) is not counted
+    end = start + seconds
+    server0 = _server_histogram(api)
+
+    def poll(k: int) -> None:
+        time.sleep(interval * k / pollers)  # spread the pollers over the interval
+        with httpx.Client(base_url=api.base_url, timeout=10) as c:
+            while time.monotonic() < end:
+                t0 = time.perf_counter()
+                r = c.get(f"/jobs/{ids[k % len(ids)]}")
+                dt = time.perf_counter() - t0
+                if time.monotonic() >= start:
+                    with lock:
+                        lat.append(dt)
+                        errors[0] += r.status_code != 200
+                if interval:
+                    time.sleep(max(0.0, interval - dt))
+
+    threads = [threading.Thread(target=poll, args=(k,)) for k in range(pollers)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    lat.sort()
+    p = statistics.quantiles(lat, n=100)
+    mode = f"each every {interval:g} s" if interval else "back to back"
+    statuses = sorted({api.job(i)["status"] for i in ids})
+    server = {b: n - server0.get(b, 0) for b, n in _server_histogram(api).items()}
+    total = server.get(float("inf"), 0)
+    s50 = next((b for b, n in sorted(server.items()) if n >= 0.5 * total), float("nan"))
+    s99 = next((b for b, n in sorted(server.items()) if n >= 0.99 * total), float("nan"))
+    print(
+        f"GET /jobs/{{id}}, {pollers} pollers {mode}: {len(lat)} requests ({len(lat) / seconds:.0f}/s), "
+        f"client p50 {p[49] * 1000:.1f} ms, p99 {p[98] * 1000:.1f} ms, max {lat[-1] * 1000:.1f} ms, "
+        f"non-200 {errors[0]}; in the API: p50 <= {s50 * 1000:g} ms, p99 <= {s99 * 1000:g} ms (histogram "
+        f"buckets); jobs {statuses}"
+    )
+
+
+def _server_histogram(api) -> dict[float, int]:
+    """Cumulative bucket counts of the API's own latency histogram for GET /jobs/{job_id}."""
+    out: dict[float, int] = {}
+    prefix = 'rdmesh_http_request_duration_seconds_bucket{method="GET",route="/jobs/{job_id}"'
+    for line in api.client.get("/metrics").text.splitlines():
+        if line.startswith(prefix):
+            le = line.split('le="')[1].split('"')[0]
+            out[float("inf") if le == "+Inf" else float(le)] = int(float(line.rsplit(" ", 1)[1]))
+    return out
 
 
 def main() -> None:

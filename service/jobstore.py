@@ -66,6 +66,7 @@ class JobService:
         self.settings = settings
         self.redis = redis
         self.storage = storage
+        self._manifests: dict[str, dict[str, Any]] = {}
 
     def queue(self, preset: str) -> Queue:
         return Queue(self.settings.queue_name(preset), connection=self.redis, serializer=SERIALIZER)
@@ -185,7 +186,13 @@ class JobService:
             return None
 
     def _manifest(self, job_id: str, owner: str) -> dict[str, Any]:
-        manifest = self.storage.read_manifest(job_id) if valid_job_id(job_id) else None
+        manifest = self._manifests.get(job_id)
+        if manifest is None and valid_job_id(job_id):
+            manifest = self.storage.read_manifest(job_id)
+            if manifest is not None:  # written once before the job is queued, never changed: cacheable
+                if len(self._manifests) >= 4096:
+                    self._manifests.pop(next(iter(self._manifests)))
+                self._manifests[job_id] = manifest
         if manifest is None or manifest.get("owner", "") != owner:
             raise ProblemError("job_not_found", "unknown_id", f"no job {job_id!r}")
         return manifest
@@ -193,7 +200,14 @@ class JobService:
     def resource(self, job_id: str, owner: str) -> dict[str, Any]:
         """The job resource (``service.schemas.Job``); 404 unknown, 410 expired."""
         manifest = self._manifest(job_id, owner)
-        status_doc = self.storage.read_status(job_id)
+        job = self._fetch(job_id)
+        rq_status = job.get_status(refresh=False) if job is not None else None
+        # status.json exists once the job is terminal; a queued or running job has none to read
+        status_doc = (
+            None
+            if rq_status in _QUEUED or rq_status == RQStatus.STARTED
+            else self.storage.read_status(job_id)
+        )
         if status_doc and time.time() >= float(status_doc.get("expires_at_unix", float("inf"))):
             raise ProblemError(
                 "job_expired",
@@ -201,7 +215,6 @@ class JobService:
                 f"job {job_id} expired at {status_doc.get('expires_at')}",
                 expires_at=status_doc.get("expires_at"),
             )
-        job = self._fetch(job_id)
         base = {
             "id": job_id,
             "created_at": manifest["created_at"],
@@ -213,7 +226,6 @@ class JobService:
         if job is None:
             return {**base, **self._from_status_doc(status_doc, manifest)}
         meta = job.meta or {}
-        rq_status = job.get_status(refresh=False)
         status = _map_status(rq_status, meta)
         progress = meta.get("progress") or {"stage": "queued", "fraction": 0.0, "updated_at": None}
         if status == "queued":

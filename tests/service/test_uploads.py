@@ -336,6 +336,25 @@ def test_submit_then_cancel_a_queued_job(api: Api, stack: Stack, tiny_inputs: tu
     assert api.client.get("/jobs/..%2Fetc").status_code in (404, 422)
 
 
+def test_expired_jobs_answer_410_and_are_swept(
+    api: Api, stack: Stack, tiny_inputs: tuple[Path, Path]
+) -> None:
+    jid = api.submit(*tiny_inputs).json()["id"]
+    api.client.delete(f"/jobs/{jid}")
+    status_file = stack.job_dir(jid) / "status.json"
+    doc = json.loads(status_file.read_text())
+    doc["expires_at_unix"] = time.time() - 1  # as if the retention had passed
+    status_file.write_text(json.dumps(doc))
+    for path in (f"/jobs/{jid}", f"/jobs/{jid}/animation.glb", f"/jobs/{jid}/report.json"):
+        r = api.client.get(path)
+        assert (r.status_code, r.json()["code"]) == (410, "job_expired"), path
+    from worker.storage import LocalStorage
+
+    assert LocalStorage(stack.storage).sweep().expired_jobs == 1
+    assert not (stack.job_dir(jid) / "input").exists()
+    assert api.client.get(f"/jobs/{jid}").status_code == 410  # the tombstone still answers
+
+
 def test_one_idempotency_key_makes_one_job(api: Api, stack: Stack, tiny_inputs: tuple[Path, Path]) -> None:
     mesh, video = tiny_inputs
     files = {"mesh": ("m.glb", mesh.read_bytes()), "video": ("v.mp4", video.read_bytes())}
@@ -427,3 +446,14 @@ def test_api_keys(stack: Stack, tiny_inputs: tuple[Path, Path]) -> None:
     assert keyed.client.get(f"/jobs/{jid}", headers={"X-API-Key": "alpha"}).status_code == 200
     assert keyed.client.get(f"/jobs/{jid}", headers={"X-API-Key": "beta"}).status_code == 404  # not its job
     assert keyed.client.get("/healthz").status_code == 200 and keyed.client.get("/metrics").status_code == 200
+
+
+def test_api_process_never_loads_torch(api: Api, tiny_inputs: tuple[Path, Path]) -> None:
+    """After validating uploads, torch is mapped only in the validation child, not in the API process."""
+    assert api.submit(*tiny_inputs).status_code == 202
+    maps = Path(f"/proc/{api.proc.pid}/maps").read_text()
+    assert "libtorch" not in maps and "libavcodec" not in maps
+    import psutil
+
+    children = psutil.Process(api.proc.pid).children()
+    assert any("libtorch" in Path(f"/proc/{c.pid}/maps").read_text() for c in children)
