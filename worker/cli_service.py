@@ -33,15 +33,23 @@ def worker(
     log_level: Annotated[str, typer.Option(help="Logging level.")] = "INFO",
 ) -> None:
     """Run an RQ worker: load the model once, then animate queued jobs until SIGTERM (finishes its job)."""
+    from pydantic import ValidationError
+
+    from worker.errors import InvalidParameters
     from worker.jobs import WorkerSettings
     from worker.rqworker import run_worker
 
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    settings = WorkerSettings(
-        **_overrides(
-            redis_url=redis_url, storage_root=storage_root, preset=preset, device=device, weights=weights
+    try:
+        settings = WorkerSettings(
+            **_overrides(
+                redis_url=redis_url, storage_root=storage_root, preset=preset, device=device, weights=weights
+            )
         )
-    )
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(x) for x in first.get("loc", ())) or "settings"
+        raise InvalidParameters("invalid_value", f"{where}: {first.get('msg')}") from None
     code = run_worker(settings, burst=burst, max_jobs=max_jobs, name=name, logging_level=log_level.upper())
     raise typer.Exit(code)
 
