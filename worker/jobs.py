@@ -60,6 +60,8 @@ class QueueSettings(BaseSettings):
     hard_timeout_grace_s: int = 60
     #: Fault injection for tests only: sleep this long at every stage boundary (never set in production).
     stage_delay_s: float = 0.0
+    #: ... with SIGALRM blocked, like a long C call that RQ's timeout cannot interrupt (tests only).
+    stage_delay_blocks_alarm: bool = False
 
     def queue_name(self, preset: str) -> str:
         return f"{self.queue_prefix}-{preset}"
@@ -169,6 +171,17 @@ class ProgressReporter:
             return False
 
     def _sleep(self, seconds: float) -> None:
+        import signal
+
+        if self.settings.stage_delay_blocks_alarm:
+            # One call that runs no bytecode while SIGALRM goes to another thread: RQ's timeout
+            # handler cannot run until it returns, as with a long C call.
+            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGALRM})
+            try:
+                time.sleep(seconds)
+            finally:
+                signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGALRM})
+            return
         end = time.monotonic() + seconds
         while (left := end - time.monotonic()) > 0:
             if self.canceled():

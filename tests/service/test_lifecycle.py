@@ -264,6 +264,27 @@ def test_job_timeout_ends_failed_timeout(
     assert w.wait(30) == 0
 
 
+def test_job_stuck_past_its_timeout_in_a_c_call_is_killed_and_fails_timeout(
+    strict_api: Api, stack: Stack, tiny_inputs: tuple[Path, Path]
+) -> None:
+    """SIGALRM cannot interrupt it (blocked, as during a long C call): the worker's watchdog kills the
+    worker at timeout + grace, and the reaper records ``timeout`` without a retry."""
+    w = stack.start_worker(stage_delay_s=30, stage_delay_blocks_alarm=True, hard_timeout_grace_s=2)
+    stack.wait_worker_ready(w)
+    jid = strict_api.submit(*tiny_inputs, params=TINY).json()["id"]
+    wait_until(lambda: strict_api.job(jid)["status"] == "running", 60, "the job to start")
+    t0 = time.monotonic()
+    job = strict_api.wait_status(jid, ("failed", "succeeded"), 60)
+    took = time.monotonic() - t0
+    print(
+        f"stuck job: failed/{job['error']['code']}/{job['error']['reason']} {took:.1f} s after it started "
+        f"(timeout 3 s + grace 2 s + heartbeat TTL {HEARTBEAT_TTL_S} s)"
+    )
+    assert (job["error"]["code"], job["error"]["reason"]) == ("timeout", "hard_timeout")
+    assert took < 3 + 2 + HEARTBEAT_TTL_S + 8
+    assert w.wait(10) == -9  # the watchdog killed its own process; a supervisor starts a fresh one
+
+
 # ---------------------------------------------------------------------- Redis restart
 def test_redis_restart_keeps_queued_and_running_jobs(
     api: Api, stack: Stack, tiny_inputs: tuple[Path, Path]

@@ -54,7 +54,8 @@ def test_serve_runs_a_job_and_ctrl_c_stops_everything(
             assert sup.poll() is None, (tmp_path / "serve.log").read_text()
             children = psutil.Process(sup.pid).children(recursive=True)
             names = " ".join(" ".join(c.cmdline()) for c in children)
-            assert "redis-server" in names and "uvicorn" in names and " worker" in names
+            assert "redis-server" in names and "uvicorn" in names
+            assert sum(c.cmdline()[-1] == "worker" for c in children) == 1
             mesh, video = tiny_inputs
             r = client.post(
                 "/animate",
@@ -69,6 +70,17 @@ def test_serve_runs_a_job_and_ctrl_c_stops_everything(
                 "the job",
             )
             assert job["status"] == "succeeded", job["error"]
+            # a worker that dies is replaced by the supervisor
+            (old,) = [c for c in children if c.cmdline()[-1] == "worker"]
+            old.kill()
+            old.wait(10)
+
+            def replaced() -> list[psutil.Process]:
+                procs = psutil.Process(sup.pid).children(recursive=True)
+                return [c for c in procs if c.cmdline()[-1:] == ["worker"] and c.pid != old.pid]
+
+            new_workers = wait_until(replaced, 30, "a new worker")
+            children = [c for c in children if c.pid != old.pid] + new_workers
         t0 = time.monotonic()
         sup.send_signal(signal.SIGINT)  # Ctrl-C
         assert sup.wait(timeout=60) == 0, (tmp_path / "serve.log").read_text()[-3000:]
