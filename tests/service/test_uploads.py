@@ -411,6 +411,35 @@ def test_redis_outage_gives_503_never_500_and_aof_keeps_the_jobs(
     assert _queue_len(stack) == 3
 
 
+def test_redis_kill9_right_after_202_loses_at_most_the_last_second(
+    api: Api, stack: Stack, tiny_inputs: tuple[Path, Path]
+) -> None:
+    """appendfsync always: no acknowledged job is lost; everysec: only those of the last second may be,
+    and the API reports such a job as failed/job_lost instead of pretending it is queued. (A kill -9
+    of the process keeps what Redis already wrote to the OS; the one-second window is a host crash's.)"""
+    r = stack.redis.client()
+    r.config_set("appendfsync", "always")
+    safe = [api.submit(*tiny_inputs, seed=str(i)).json()["id"] for i in range(3)]
+    stack.redis.stop(kill=True)
+    stack.redis.start()
+    wait_until(lambda: api.client.get(f"/jobs/{safe[0]}").status_code == 200, 15, "API back")
+    assert [api.job(i)["status"] for i in safe] == ["queued"] * 3
+    for i in safe:  # make room under the queue limit
+        assert api.client.delete(f"/jobs/{i}").json()["status"] == "canceled"
+    # everysec (the default): jobs older than a second survive a kill -9
+    old = [api.submit(*tiny_inputs, seed=str(10 + i)).json()["id"] for i in range(3)]
+    time.sleep(1.5)
+    recent = [api.submit(*tiny_inputs, seed=str(20 + i)).json()["id"] for i in range(3)]
+    stack.redis.stop(kill=True)
+    stack.redis.start()
+    wait_until(lambda: api.client.get(f"/jobs/{old[0]}").status_code == 200, 15, "API back")
+    assert [api.job(i)["status"] for i in old] == ["queued"] * 3
+    recent_status = [api.job(i) for i in recent]
+    lost = [j for j in recent_status if j["status"] != "queued"]
+    print(f"kill -9 of Redis (everysec): {len(lost)}/3 jobs acknowledged in the last second lost")
+    assert all(j["status"] == "failed" and j["error"]["code"] == "job_lost" for j in lost)
+
+
 def test_cors_preflight_for_configured_origins(api: Api) -> None:
     r = api.client.options(
         "/animate",
