@@ -440,6 +440,20 @@ def test_redis_kill9_right_after_202_loses_at_most_the_last_second(
     assert all(j["status"] == "failed" and j["error"]["code"] == "job_lost" for j in lost)
 
 
+def test_a_job_redis_lost_is_reported_failed_job_lost(
+    api: Api, stack: Stack, tiny_inputs: tuple[Path, Path]
+) -> None:
+    jid = api.submit(*tiny_inputs).json()["id"]
+    r = stack.redis.client()
+    r.delete(f"rq:job:{jid}")
+    r.lrem("rq:queue:animate-small", 0, jid)
+    j = api.job(jid)
+    assert j["status"] == "failed" and (j["error"]["code"], j["error"]["reason"]) == (
+        "job_lost",
+        "queue_state_lost",
+    )
+
+
 def test_cors_preflight_for_configured_origins(api: Api) -> None:
     r = api.client.options(
         "/animate",
