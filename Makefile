@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 VALIDATOR := tools/gltf-validator/node_modules/gltf-validator/package.json
 DEMO_OUT ?= out/demo
 
-.PHONY: demo test test-all lint bench validator openapi bad-files clean
+.PHONY: demo test test-all lint bench train validator openapi bad-files clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -40,6 +40,12 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_silhouette.py
+	$(BIN)/python bench/bench_model.py
+	$(BIN)/python bench/bench_pipeline.py
+
+## train: reproduce model/weights/small.safetensors from scratch on the CPU (resumable)
+train: $(STAMP)
+	tools/train_small.sh
 
 openapi: $(STAMP)
 	$(BIN)/python -m service.openapi > openapi.yaml
