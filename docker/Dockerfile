@@ -1,8 +1,8 @@
 # syntax=docker/dockerfile:1
 # CPU image of the service: the API (uvicorn) and the workers (`rdmesh worker`) run from it.
 # Build from the repository root:  docker build -f docker/Dockerfile -t rdmesh:dev .
-# The API process never imports torch, but its upload-validation children run the worker's own
-# mesh reader, so torch (CPU-only wheels, via TORCH_INDEX_URL) is in this one image.
+# One image serves both roles, so it carries torch (CPU-only wheels, via TORCH_INDEX_URL) for the
+# workers; the API process and its upload checker never import it (tested).
 
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 

@@ -16,6 +16,7 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 
+from worker.cli_data import data_app
 from worker.cli_train import train_app
 from worker.errors import RDMeshError
 
@@ -26,7 +27,6 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-from worker.cli_data import data_app
 app.add_typer(data_app, name="data")
 app.add_typer(train_app, name="train")
 

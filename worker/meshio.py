@@ -6,7 +6,7 @@ each vertex in world coordinates (the node's world transform applied, skinning a
 weights evaluated, i.e. the pose a viewer shows). ``export_animated_glb`` takes frames in exactly
 that order and ``sample_animation`` gives them back in that order, so exports keep the input's
 vertex order, UVs and materials. The model sees a welded copy (identical vertices merged, see
-``model.dmesh.weld``) and results are scattered back with ``Mesh.weld_inverse``.
+``model.weld.weld``) and results are scattered back with ``Mesh.weld_inverse``.
 
 Errors are :mod:`worker.errors` types with stable reasons (docs/errors.md).
 """
@@ -22,7 +22,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from model.dmesh import weld
+from model.weld import weld
 from worker.errors import InvalidMesh, InvalidParameters, MeshTooLarge
 from worker.gltf import (
     BinaryBuilder,

@@ -265,3 +265,13 @@ def test_json_value_fuzz_gives_typed_errors(name: str, tmp_path: Path) -> None:
     # The structural checks, not the boundary catch-all, explain nearly every refusal.
     assert outcomes.get("malformed", 0) + outcomes.get("bad_reference", 0) > 100
     assert sum(outcomes.values()) == 300
+
+
+def test_mesh_io_does_not_import_torch() -> None:
+    """The service's upload checker loads meshes with this module; it must stay light (no torch)."""
+    import subprocess
+    import sys
+
+    code = "import sys, worker.meshio; assert 'torch' not in sys.modules; print('ok')"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
