@@ -52,6 +52,7 @@ class DiTTrainConfig:
     seed: int = 0
     max_minutes: float | None = None  # stop (and checkpoint) after this much wall time in this call
     stop_at_step: int | None = None  # stop (and checkpoint) at this step (an interruption, for tests)
+    init_from: str | None = None  # a bundle whose DiT and encoder start a new run (warm start)
 
 
 def dit_step_loss(
@@ -167,6 +168,12 @@ def train_dit(
         step, best_score, elapsed = st["step"], st["best_score"], st["elapsed_s"]
         log.log("resume", step=step)
     else:
+        if tc.init_from:
+            from model.train.bundle import load_bundle
+
+            b = load_bundle(tc.init_from)
+            dit.load_state_dict(b.dit.state_dict())
+            encoder.load_state_dict(b.video_encoder.state_dict())
         log.log("start", config=cfg.to_dict(), encoder=dataclasses.asdict(enc_cfg),
                 train=dataclasses.asdict(tc), n_train=len(train), n_val=len(val))
     x_train = stats.scale(train_latents)

@@ -48,6 +48,7 @@ class VAETrainConfig:
     seed: int = 0
     max_minutes: float | None = None  # stop (and checkpoint) after this much wall time in this call
     stop_at_step: int | None = None  # stop (and checkpoint) at this step (an interruption, for tests)
+    init_from: str | None = None  # a bundle whose VAE starts a new run (warm start; fresh optimiser)
 
 
 def autocast(enabled: bool):
@@ -118,6 +119,10 @@ def train_vae(
         step, best_score, elapsed = st["step"], st["best_score"], st["elapsed_s"]
         log.log("resume", step=step)
     else:
+        if tc.init_from:
+            from model.train.bundle import load_bundle
+
+            vae.load_state_dict(load_bundle(tc.init_from).vae.state_dict())
         log.log("start", config=cfg.to_dict(), train=dataclasses.asdict(tc), n_train=len(train), n_val=len(val))
 
     def state() -> dict:

@@ -334,3 +334,17 @@ def test_prepared_cache_is_reused_and_extended(tmp_path):
     assert [c.name for c in three] == [f"toy{TOY_VAL_OFFSET + i}" for i in range(3)]
     assert torch.equal(three[0].pc, two[0].pc)
     assert len(prepared_split("toy", "val", cfg, 2, tmp_path, progress=False)) == 3
+
+
+def test_warm_start_from_a_bundle(trained, clips, tmp_path):
+    t = trained
+    path = save_bundle(tmp_path / "b.safetensors", t["cfg"], t["vae"], t["dit"], t["enc"], t["stats"],
+                       dtype=torch.float32)
+    vae = train_vae(t["cfg"], clips[:4], clips[4:], tmp_path / "v", VAETrainConfig(steps=0, init_from=str(path)),
+                    progress=False)
+    torch.testing.assert_close(_params(vae), _params(t["vae"]), rtol=0, atol=0)
+    tc = dataclasses.replace(t["tc"], steps=0, init_from=str(path))
+    dit, enc = train_dit(t["cfg"], t["enc_cfg"], t["vae"], t["stats"], t["lat"][:4], clips[:4], t["lat"][4:],
+                         clips[4:], tmp_path / "d", tc, progress=False)
+    torch.testing.assert_close(_params(dit), _params(t["dit"]), rtol=0, atol=0)
+    torch.testing.assert_close(_params(enc), _params(t["enc"]), rtol=0, atol=0)
