@@ -23,8 +23,8 @@ validator: $(VALIDATOR)
 ## demo: the main job on the bundled example (CPU, no server)
 demo: $(STAMP)
 	$(BIN)/rdmesh inspect examples/robot_dance/mesh.glb
-	$(BIN)/rdmesh silhouettes examples/robot_dance/video_bg.mp4 -o $(DEMO_OUT)/silhouettes.mp4
-	@echo "wrote $(DEMO_OUT)/silhouettes.mp4 (the framed silhouettes the model sees)"
+	$(BIN)/rdmesh animate examples/robot_dance/mesh.glb examples/robot_dance/video_bg.mp4 -o $(DEMO_OUT)/robot.glb
+	@echo "outputs: $(DEMO_OUT)/robot.glb (animated glTF), $(DEMO_OUT)/robot_preview.mp4, $(DEMO_OUT)/robot_report.json"
 
 ## test: lint + the default test suite (what CI runs)
 test: $(STAMP) $(VALIDATOR)
