@@ -492,11 +492,16 @@ def test_api_keys(stack: Stack, tiny_inputs: tuple[Path, Path]) -> None:
 
 
 def test_api_process_never_loads_torch(api: Api, tiny_inputs: tuple[Path, Path]) -> None:
-    """After validating uploads, torch is mapped only in the validation child, not in the API process."""
+    """After validating uploads: the decoders are mapped only in the validation child, torch nowhere in the API.
+
+    The child really did the checking (it has FFmpeg's libavcodec mapped); since mesh I/O is torch-free
+    (model/weld.py) neither process maps libtorch.
+    """
     assert api.submit(*tiny_inputs).status_code == 202
     maps = Path(f"/proc/{api.proc.pid}/maps").read_text()
     assert "libtorch" not in maps and "libavcodec" not in maps
     import psutil
 
-    children = psutil.Process(api.proc.pid).children()
-    assert any("libtorch" in Path(f"/proc/{c.pid}/maps").read_text() for c in children)
+    children = [Path(f"/proc/{c.pid}/maps").read_text() for c in psutil.Process(api.proc.pid).children()]
+    assert any("libavcodec" in m for m in children)
+    assert not any("libtorch" in m for m in children)
