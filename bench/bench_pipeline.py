@@ -41,7 +41,7 @@ def make_inputs(tmp: Path, target_vertices: int) -> tuple[Path, Path]:
 
     v, f, inv = weld(v, f)
     seq = seq[:, np.unique(inv, return_index=True)[1]]
-    while v.shape[0] * 2 < target_vertices:  # each subdivision multiplies the count by about 4
+    while v.shape[0] < 0.8 * target_vertices:  # each subdivision multiplies the count by about 4
         # subdivide rest and every frame identically (new vertices = edge midpoints, same order for all)
         m = trimesh.Trimesh(v, f, process=False)
         v2, f2 = trimesh.remesh.subdivide(m.vertices, m.faces)

@@ -34,14 +34,17 @@ def build_proxy(vertices: np.ndarray, faces: np.ndarray, budget: int) -> Proxy:
     """Decimate (vertices (N, 3), faces (F, 3)) to at most ``budget`` vertices and bind every vertex to it."""
     import fast_simplification
 
-    vf, ff = vertices.astype(np.float32), faces.astype(np.int32)
+    pv, pf = vertices.astype(np.float64), faces.astype(np.int64)
     target = int(1.8 * budget)  # a closed surface has about twice as many faces as vertices
-    for _ in range(4):  # the decimator may stop short of its target: tighten until within budget
-        pv, pf = fast_simplification.simplify(vf, ff, target_count=max(target, 4), agg=7.0)
+    for _ in range(6):
+        # One pass can stall far above its target on large meshes (measured: 294,914 -> 13,466 whatever
+        # the target); decimating the result again goes on from there (13,466 -> 7,374).
+        pv, pf = fast_simplification.simplify(
+            pv.astype(np.float32), pf.astype(np.int32), target_count=max(target, 4), agg=7.0
+        )
         pv, pf = _drop_unused(pv.astype(np.float64), pf.astype(np.int64))
         if pv.shape[0] <= budget:
             break
-        target = int(target * 0.8 * budget / pv.shape[0])
     else:
         raise ValueError(f"could not decimate {vertices.shape[0]} vertices to {budget}")
     tri, bary = closest_triangles(vertices, pv, pf)
