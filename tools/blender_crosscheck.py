@@ -1,9 +1,9 @@
 """Cross-check our glTF animation evaluator (worker.meshio.AnimatedAsset) against Blender.
 
-Run with Blender's Python module in a SCRATCH environment (never a project dependency)::
+Run with Blender's Python module in a scratch environment outside the repo ($SCRATCH; never a project dependency)::
 
-    python3.11 -m venv /tmp/bpy-venv && /tmp/bpy-venv/bin/pip install bpy==4.2.0
-    /tmp/bpy-venv/bin/python tools/blender_crosscheck.py blender  ASSET.glb ... --times 12 --out blender.npz
+    python3.11 -m venv "$SCRATCH/bpy-venv" && "$SCRATCH/bpy-venv/bin/pip" install bpy==4.2.0
+    "$SCRATCH/bpy-venv/bin/python" tools/blender_crosscheck.py blender  ASSET.glb ... --times 12 --out blender.npz
     .venv/bin/python tools/blender_crosscheck.py compare blender.npz --json docs/data/blender_crosscheck.json
 
 The ``blender`` step imports each file with Blender's glTF importer and writes, for every clip and
