@@ -4,9 +4,10 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 VALIDATOR := tools/gltf-validator/node_modules/gltf-validator/package.json
+WEB := service/static/vendor/three/VERSION
 DEMO_OUT ?= out/demo
 
-.PHONY: demo test test-all lint bench train validator openapi bad-files clean
+.PHONY: demo test test-all lint bench train validator web openapi bad-files clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +21,12 @@ $(VALIDATOR): tools/gltf-validator/package-lock.json
 
 validator: $(VALIDATOR)
 
+## web: three.js for the page at / (vendored into service/static/vendor) and playwright-core for its tests
+$(WEB): web/package-lock.json web/install.mjs
+	cd web && npm ci --no-audit --no-fund --silent && node install.mjs
+
+web: $(WEB)
+
 ## demo: the main job on the bundled example (CPU, no server)
 demo: $(STAMP)
 	$(BIN)/rdmesh inspect examples/robot_dance/mesh.glb
@@ -27,11 +34,11 @@ demo: $(STAMP)
 	@echo "outputs: $(DEMO_OUT)/robot.glb (animated glTF), $(DEMO_OUT)/robot_preview.mp4, $(DEMO_OUT)/robot_report.json"
 
 ## test: lint + the default test suite (what CI runs)
-test: $(STAMP) $(VALIDATOR)
+test: $(STAMP) $(VALIDATOR) $(WEB)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -m "not slow" -q
 
-test-all: $(STAMP) $(VALIDATOR)
+test-all: $(STAMP) $(VALIDATOR) $(WEB)
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
@@ -54,4 +61,4 @@ bad-files: $(STAMP)
 	$(BIN)/python tests/data/make_bad_meshes.py
 
 clean:
-	rm -rf $(VENV) out .pytest_cache .ruff_cache tools/gltf-validator/node_modules
+	rm -rf $(VENV) out .pytest_cache .ruff_cache tools/gltf-validator/node_modules web/node_modules service/static/vendor

@@ -5,6 +5,13 @@
 # workers; the API process and its upload checker never import it (tested).
 
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+ARG NODE_IMAGE=node:20-bookworm-slim
+
+# The try-it page's three.js, from the npm lock file (served by the API; no CDN at run time).
+FROM ${NODE_IMAGE} AS web
+WORKDIR /src/web
+COPY web/package.json web/package-lock.json web/install.mjs ./
+RUN npm ci --omit=dev --no-audit --no-fund && node install.mjs
 
 FROM ${PYTHON_IMAGE} AS build
 # PyTorch's CPU-only wheel index keeps the image small; empty = the default index (CUDA wheels).
@@ -32,6 +39,9 @@ ENV PATH=/opt/venv/bin:$PATH \
     RDMESH_STORAGE_ROOT=/data/storage \
     RDMESH_HEALTH_FILE=/tmp/rdmesh-worker.alive
 COPY --from=build /opt/venv /opt/venv
+# The page (service/static) beside the installed service package, with the vendored three.js.
+COPY service/static /opt/venv/lib/python3.11/site-packages/service/static
+COPY --from=web /src/service/static/vendor /opt/venv/lib/python3.11/site-packages/service/static/vendor
 # A named volume mounted on /data starts as a copy of this directory, owned by the service user.
 RUN groupadd --gid 10001 rdmesh \
  && useradd --uid 10001 --gid 10001 --no-create-home --shell /usr/sbin/nologin rdmesh \

@@ -11,10 +11,13 @@ import logging
 import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import FileResponse
+from fastapi.staticfiles import StaticFiles
 
 from service import __version__
 from service.limits import BodyLimitMiddleware
@@ -24,6 +27,7 @@ from service.routers import animate, health, jobs
 from service.settings import Settings, get_settings
 
 log = logging.getLogger("rdmesh.api")
+STATIC = Path(__file__).resolve().parent / "static"
 
 
 class Housekeeper:
@@ -116,6 +120,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(animate.router)
     app.include_router(jobs.router)
     app.include_router(health.router)
+    _mount_page(app)
 
     upload_cap = settings.max_upload_bytes
 
@@ -134,6 +139,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(RequestMetricsMiddleware, metrics=app.state.request_metrics)
     _document_problems(app)
     return app
+
+
+def _mount_page(app: FastAPI) -> None:
+    """The try-it page at ``/`` and its files (with the vendored three.js) under ``/static``."""
+
+    @app.get("/", include_in_schema=False)
+    def page() -> FileResponse:
+        return FileResponse(STATIC / "index.html", media_type="text/html")
+
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
 
 def _document_problems(app: FastAPI) -> None:
