@@ -198,19 +198,48 @@ def bench_neighbour_50k(cfg: ModelConfig) -> None:
     )
 
 
-def bench_fps(n: int = 8192, k: int = 1024, dims: tuple[int, ...] = (3, 32, 96, 256)) -> None:
-    """FPS latency N -> K in feature spaces of several widths (best and median of 5 after a warm-up)."""
-    for c in dims:
-        x = torch.randn(1, n, c)
-        farthest_point_sampling(x, None, k)
-        times = []
-        for _ in range(5):
-            t = time.perf_counter()
-            farthest_point_sampling(x, None, k)
-            times.append(time.perf_counter() - t)
+def vae_embeddings(name: str, n: int = 8192) -> torch.Tensor:
+    """The frame-0 embeddings e0 (n, D) that the VAE of preset ``name`` runs FPS on, for a bumpy grid of
+    n vertices: the bundled weights for ``small`` when present, else (and for ``official``) the
+    preset's initialisation."""
+    cfg = preset(name)
+    vae = RDMeshVAE(cfg.vae).eval()
+    bundled = Path(__file__).resolve().parents[1] / "model" / "weights" / "small.safetensors"
+    if name == "small" and bundled.is_file():
+        from model.train.bundle import load_bundle
+
+        vae = load_bundle(bundled).vae.eval()
+    v, f = grid_mesh(n + 200)  # the grid rounds its count: take exactly n of its vertices
+    v = v[:n]
+    f = f[(f < n).all(1)]
+    graph = build_graph([f], n, [n], cfg.vae.neighbour_mode, cfg.num_hops, cfg.alpha_hops)
+    with torch.no_grad():
+        _, e0 = vae.embed_condition(v[None], graph, torch.ones(1, n, dtype=torch.bool))
+    return e0.float()
+
+
+def bench_fps(n: int = 8192, k: int = 1024, presets: tuple[str, ...] = ("small", "official")) -> None:
+    """FPS latency N -> K (median and best of 5 after a warm-up), plain and pruned kernels (same indices):
+    xyz, Gaussian features of several widths, and the VAE embeddings the presets run FPS on."""
+    cases = [("xyz of a grid mesh", grid_mesh(n + 200)[0][:n][None])]
+    cases += [(f"Gaussian {c}-d", torch.randn(1, n, c, generator=torch.Generator().manual_seed(c))) for c in (32, 256)]
+    cases += [(f"{p} VAE e0 ({preset(p).vae.dim}-d)", vae_embeddings(p, n)) for p in presets]
+    for label, x in cases:
+        times, outs = {}, {}
+        for prune in (False, True):
+            outs[prune] = farthest_point_sampling(x, None, k, prune=prune)
+            ts = []
+            for _ in range(5):
+                t = time.perf_counter()
+                farthest_point_sampling(x, None, k, prune=prune)
+                ts.append(time.perf_counter() - t)
+            times[prune] = ts
+        same = "same indices" if torch.equal(outs[False], outs[True]) else "INDICES DIFFER"
+        plain, pruned = (statistics.median(times[p]) * 1e3 for p in (False, True))
         print(
-            f"FPS N={n} -> K={k}, {c:>3}-d features: best {min(times) * 1e3:.1f} ms, "
-            f"median {statistics.median(times) * 1e3:.1f} ms (one thread)"
+            f"FPS N={n} -> K={k}, {label}: plain median {plain:.1f} ms (best {min(times[False]) * 1e3:.1f}), "
+            f"pruned median {pruned:.1f} ms (best {min(times[True]) * 1e3:.1f}), ratio {plain / pruned:.2f}x, "
+            f"{same} (one thread)"
         )
 
 
@@ -222,18 +251,22 @@ def main() -> None:
     ap.add_argument("--video-tokens", type=int, default=0, help="0: 1088 for official, 256 for small")
     ap.add_argument("--full-official", action="store_true", help="run the official 126-call sample in full")
     ap.add_argument("--skip-50k", action="store_true")
+    ap.add_argument("--fps-only", action="store_true", help="only the farthest point sampling figures")
     ap.add_argument("--runs", type=int, default=3, help="timed runs per measurement (best is printed)")
     args = ap.parse_args()
     global RUNS
     RUNS = args.runs
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    if args.fps_only:
+        bench_fps(presets=tuple(args.presets))
+        return
     for name in args.presets:
         cfg = preset(name)
         vt = args.video_tokens or (1088 if cfg.video_encoder == "wan" else 256)
         bench_preset(cfg, args.sizes, args.full_official, vt)
     print()
-    bench_fps()
+    bench_fps(presets=tuple(args.presets))
     if not args.skip_50k:
         print()
         for name in args.presets:

@@ -5,6 +5,17 @@ the first ``lengths[b]`` points; distance is the squared Euclidean distance in f
 feature space (the VAE passes its D-wide frame-0 embedding), accumulated feature by feature; every
 step keeps each point's minimum distance to the selected set and takes the arg-max, ties to the
 lowest index; output (B, K) is −1 past ``min(K, lengths[b])``.
+
+Wide features (the VAE's 96- or 256-d embeddings) make the plain kernel memory-bound: every step
+streams all N·C floats (8 MB at N = 8,192, C = 256). The pruned kernel first bounds each point's new
+distance from below in a PCA subspace of r ≪ C dimensions plus the residual norms (exact maths: the
+projected distance plus the squared difference of residual norms never exceeds the full distance)
+and computes the exact C-wide distance only for points whose bound does not already exceed their
+running minimum. Those exact distances are accumulated in the same order as the plain kernel, so the
+indices are identical (tested against a brute force); measured on real VAE embeddings of an 8,192-
+vertex mesh, 1–3 % of the points need the exact distance per step, and ``bench/bench_model.py``
+prints both kernels. Data without low-dimensional structure (random Gaussians) prune nothing; the
+kernel then notices after a few steps and finishes with the plain loop.
 """
 
 from __future__ import annotations
@@ -61,10 +72,130 @@ def _fps_kernel(xt, length, k, out):  # pragma: no cover - jit compiled
         last = arg
 
 
-def farthest_point_sampling(points: torch.Tensor, lengths: torch.Tensor | None, k: int) -> torch.Tensor:
+@numba.njit(cache=True, nogil=True)
+def _fps_kernel_pruned(xt, xr, pt, res, length, k, out, rel, abs_tol):  # pragma: no cover - jit compiled
+    """Same result as :func:`_fps_kernel`, computing exact distances only where a lower bound allows.
+
+    xt: (C, N) and xr: (N, C) the float32 features (feature- and point-major); pt: (r, N) their
+    centred PCA coordinates; res: (N,) the norms of the residuals off that subspace. A point is
+    skipped when ``lb > best·rel + abs_tol`` (float32 error margins, see :func:`_pruning_margins`),
+    i.e. when its exact distance cannot be below its running minimum. Returns the exact-distance count.
+    """
+    c_dim = xt.shape[0]
+    r_dim = pt.shape[0]
+    m = min(k, length)
+    if m <= 0:
+        return 0
+    best = np.full(length, np.inf, np.float32)
+    work = np.empty(length, np.float32)
+    last = 0
+    out[0] = 0
+    n_exact = 0
+    pruning = True
+    for i in range(1, m):
+        if pruning and i == 16 and n_exact > 0.25 * 15 * length:
+            pruning = False  # no low-dimensional structure: the bounds cost more than they save
+        arg = 0
+        top = np.float32(-1.0)
+        if pruning:
+            rc = res[last]
+            for p in range(length):
+                t = res[p] - rc
+                work[p] = t * t
+            for j in range(r_dim):
+                yj = pt[j, last]
+                row = pt[j]
+                for p in range(length):
+                    d = row[p] - yj
+                    work[p] += d * d
+            xl = xr[last]
+            for p in range(length):
+                v = best[p]
+                if work[p] <= v * rel + abs_tol:
+                    n_exact += 1
+                    xp = xr[p]
+                    dp = np.float32(0.0)
+                    for c in range(c_dim):  # the plain kernel's order: feature by feature
+                        d = xp[c] - xl[c]
+                        dp += d * d
+                    if dp < v:
+                        v = dp
+                        best[p] = v
+                if v > top:
+                    top = v
+                    arg = p
+        else:
+            for p in range(length):
+                work[p] = np.float32(0.0)
+            for c in range(c_dim):
+                y = xt[c, last]
+                row = xt[c]
+                for p in range(length):
+                    d = row[p] - y
+                    work[p] += d * d
+            n_exact += length
+            for p in range(length):
+                v = best[p]
+                dp = work[p]
+                if dp < v:
+                    v = dp
+                    best[p] = v
+                if v > top:
+                    top = v
+                    arg = p
+        out[i] = arg
+        last = arg
+    return n_exact
+
+
+PRUNE_MIN_FEATURES = 24  # below this width the plain kernel is already cheap
+PRUNE_MIN_POINTS = 2048
+PRUNE_RANK = 32
+_F32_EPS = float(np.finfo(np.float32).eps)
+
+
+def _pruning_margins(c_dim: int, r_dim: int, max_sq_norm: float) -> tuple[np.float32, np.float32]:
+    """(rel, abs_tol) so that ``lb > best·rel + abs_tol`` proves the exact float32 distance ≥ best.
+
+    The exact distance (C squares summed in float32) is at least (1 − (C+2)ε) of the real one; the
+    float32 projection and residual norms put an error of at most ~√r·(C+2)ε·(‖x‖ + ‖c‖) on each
+    bound coordinate, i.e. ≤ a·(lb + M) with a = 2√r·(C+2)ε and M the largest centred squared norm
+    (AM-GM). Both margins are taken 4× larger than these first-order bounds.
+    """
+    a = 2.0 * np.sqrt(r_dim) * (c_dim + 2) * _F32_EPS
+    rel = 1.0 + 4.0 * ((c_dim + 2) * _F32_EPS + a)
+    return np.float32(rel), np.float32(4.0 * a * max_sq_norm)
+
+
+def _fps_one(x: torch.Tensor, k: int, out: np.ndarray, prune: bool | None = None) -> int:
+    """FPS of one cloud x: (length, C) float32 into out (k,); returns the number of exact distances."""
+    length, c_dim = x.shape
+    xt = np.ascontiguousarray(x.numpy().T)  # (C, length)
+    if prune is None:
+        prune = c_dim >= PRUNE_MIN_FEATURES and length >= PRUNE_MIN_POINTS and k > 16
+    if not prune or length == 0:
+        _fps_kernel(xt, length, k, out)
+        return max(min(k, length) - 1, 0) * length
+    r_dim = min(PRUNE_RANK, c_dim - 1)
+    xc = x - x.mean(0)
+    sub = xc[torch.linspace(0, length - 1, min(length, 1024)).long()]  # basis from a subsample: cheap
+    basis = torch.linalg.eigh(sub.T @ sub).eigenvectors[:, -r_dim:]  # (C, r), orthonormal columns
+    proj = xc @ basis  # (length, r)
+    res = (xc - proj @ basis.T).norm(dim=1)  # (length,)
+    rel, abs_tol = _pruning_margins(c_dim, r_dim, float((xc * xc).sum(1).max()))
+    return _fps_kernel_pruned(
+        xt, np.ascontiguousarray(x.numpy()), np.ascontiguousarray(proj.numpy().T), res.numpy(), length, k, out,
+        rel, abs_tol,
+    )
+
+
+def farthest_point_sampling(
+    points: torch.Tensor, lengths: torch.Tensor | None, k: int, prune: bool | None = None
+) -> torch.Tensor:
     """Farthest point sampling. points: (B, N, C), lengths: (B,) or None (all N) -> (B, k) int64.
 
-    Runs a compiled CPU kernel (feature-major, vectorised over points); exact same indices as
+    Runs a compiled CPU kernel (feature-major, vectorised over points; the pruned variant for wide
+    features, ``prune=None`` choosing by width and size); exact same indices as
     :func:`farthest_point_sampling_torch`, the readable reference.
     """
     b, n, _ = points.shape
@@ -72,8 +203,7 @@ def farthest_point_sampling(points: torch.Tensor, lengths: torch.Tensor | None, 
     x = points.detach().to("cpu", torch.float32)
     out = np.full((b, k), -1, dtype=np.int64)
     for i in range(b):
-        xt = np.ascontiguousarray(x[i, : lens[i]].numpy().T)  # (C, length)
-        _fps_kernel(xt, lens[i], k, out[i])
+        _fps_one(x[i, : lens[i]].contiguous(), k, out[i], prune)
     return torch.from_numpy(out).to(points.device)
 
 

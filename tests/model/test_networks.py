@@ -171,17 +171,55 @@ def brute_force_fps(x: torch.Tensor, length: int, k: int) -> list[int]:
     return sel + [-1] * (k - len(sel))
 
 
+@pytest.mark.parametrize("prune", [False, True])
 @pytest.mark.parametrize("c", [3, 17])
-def test_fps_equals_brute_force(c):
+def test_fps_equals_brute_force(c, prune):
     g = torch.Generator().manual_seed(c)
     x = torch.randint(-20, 20, (2, 150, c), generator=g).float() / 4  # exact in float32 and float64
     x[0, 40:60] = x[0, 10]  # duplicates and ties: first index wins
     lengths = torch.tensor([150, 90])
-    fast = farthest_point_sampling(x, lengths, 120)
+    fast = farthest_point_sampling(x, lengths, 120, prune=prune)
     assert torch.equal(fast, farthest_point_sampling_torch(x, lengths, 120))
     for b in range(2):
         assert fast[b].tolist() == brute_force_fps(x[b], int(lengths[b]), 120)
     assert torch.all(fast[1, 90:] == -1)
+
+
+def _embedded_surface(n: int, width: int, seed: int) -> torch.Tensor:
+    """Points of a wavy surface lifted to ``width`` dims by Fourier features and a random projection,
+    like the VAE's embeddings: (n, width) float32 with low intrinsic dimension."""
+    g = torch.Generator().manual_seed(seed)
+    uv = torch.rand(n, 2, generator=g)
+    xyz = torch.cat([uv, 0.2 * torch.sin(6 * uv[:, :1]) * torch.cos(4 * uv[:, 1:])], 1)
+    freqs = 2.0 ** torch.arange(6) * torch.pi
+    feats = torch.cat([(xyz[..., None] * freqs).flatten(1).sin(), (xyz[..., None] * freqs).flatten(1).cos(), xyz], 1)
+    return feats @ torch.randn(feats.shape[1], width, generator=g) / feats.shape[1] ** 0.5
+
+
+@pytest.mark.parametrize("width", [32, 96])
+def test_fps_pruned_kernel_equals_plain_on_embeddings(width):
+    """The pruned kernel (PCA lower bounds) gives the plain kernel's indices, and prunes most points."""
+    from model.fps import _fps_one
+
+    x = _embedded_surface(3000, width, width)
+    plain, pruned = np.full(400, -1, np.int64), np.full(400, -1, np.int64)
+    _fps_one(x, 400, plain, prune=False)
+    n_exact = _fps_one(x, 400, pruned, prune=True)
+    assert pruned.tolist() == plain.tolist()
+    assert n_exact < 0.5 * 399 * 3000  # it really prunes (measured: a few % of the points per step)
+    ref = farthest_point_sampling_torch(x[None], None, 400)[0]
+    assert ref.tolist() == plain.tolist()
+
+
+def test_fps_pruned_kernel_falls_back_on_unstructured_data():
+    """Gaussian noise has no low-dimensional structure: same indices, via the plain loop after 16 steps."""
+    from model.fps import _fps_one
+
+    x = torch.randn(2500, 64, generator=torch.Generator().manual_seed(1))
+    plain, pruned = np.full(200, -1, np.int64), np.full(200, -1, np.int64)
+    _fps_one(x, 200, plain, prune=False)
+    _fps_one(x, 200, pruned, prune=True)
+    assert pruned.tolist() == plain.tolist()
 
 
 def test_fill_unfilled_cyclic():

@@ -1,8 +1,9 @@
 """Parity with the official release: the fixture state dicts load strictly into our modules and every
 stored intermediate and output matches (atol 1e-5 / rtol 1e-4; integers and booleans exactly).
 
-With PyTorch's MATH attention backend (the one the fixtures were made with) the outputs are
-bit-identical on this machine; the default CPU kernels differ by float32 rounding only.
+With PyTorch's MATH attention backend (the one the fixtures were made with) the outputs were
+bit-identical on an Intel Xeon and within 1.3e-6 on an AMD EPYC; the default CPU kernels differ by
+float32 rounding only.
 """
 
 from __future__ import annotations
@@ -115,9 +116,10 @@ def test_vae_encoder_outputs(vae, vio, backend):
         (enc.kl_x1, "kl_x1"),
         (enc.kl_xt, "kl_temp"),
     ]:
+        # The acceptance tolerance (atol 1e-5 / rtol 1e-4) on both attention backends. On the math backend
+        # these agreed to 1e-6 on an Intel Xeon, but not on an AMD EPYC (2 of 512 elements of mean_x1 off
+        # by 1.25e-6: its BLAS sums in another order), so no tighter bound is asserted.
         close(ours, vio[f"out.{name}"])
-        if backend == "math":  # the fixtures' own attention kernel: agreement to the last bits
-            torch.testing.assert_close(ours, vio[f"out.{name}"], atol=1e-6, rtol=1e-6)
 
 
 def test_vae_decoder_outputs(vae, vio):
