@@ -27,33 +27,39 @@ sys.path.insert(0, str(ROOT))
 
 
 def make_inputs(tmp: Path, target_vertices: int) -> tuple[Path, Path]:
-    """A subdivided copy of the bundled fox (≈ target_vertices welded) and its video rendered at 256²."""
+    """A refined copy of the bundled fox (within 5 % of target_vertices welded) and its video at 256².
+
+    The fox is subdivided (each pass multiplies the count by about 4) until it has at least the target
+    count, then decimated to the target with fast-simplification, so "100k" means 100k, not the next
+    power of 4. The video is rendered once from the fox's own animation (same silhouettes).
+    """
+    import fast_simplification
     import trimesh
 
+    from model.dmesh import weld
     from model.silhouette import render_framed_silhouettes
     from tests.gltf_cases import AssetWriter
     from worker.video_out import write_mp4
 
     gt = np.load(ROOT / "examples" / "fox_walk" / "gt.npz")
-    v, f = gt["rest"].astype(np.float64), gt["faces"].astype(np.int64)
-    seq = gt["seq"].astype(np.float64)
-    from model.dmesh import weld
-
-    v, f, inv = weld(v, f)
-    seq = seq[:, np.unique(inv, return_index=True)[1]]
-    while v.shape[0] < 0.8 * target_vertices:  # each subdivision multiplies the count by about 4
-        # subdivide rest and every frame identically (new vertices = edge midpoints, same order for all)
-        m = trimesh.Trimesh(v, f, process=False)
-        v2, f2 = trimesh.remesh.subdivide(m.vertices, m.faces)
-        seq = np.stack([trimesh.remesh.subdivide(s, m.faces)[0] for s in seq])
-        v, f = v2, f2
+    v0, f0 = gt["rest"].astype(np.float64), gt["faces"].astype(np.int64)
+    v0, f0, inv = weld(v0, f0)
+    seq = gt["seq"].astype(np.float64)[:, np.unique(inv, return_index=True)[1]]
+    v, f = v0, f0
+    while v.shape[0] < target_vertices:
+        v, f = trimesh.remesh.subdivide(v, f)
+    if v.shape[0] > 1.05 * target_vertices:
+        # faces ~ 2 x vertices on a closed-ish mesh: aim the face reduction at the vertex target
+        reduction = 1.0 - target_vertices / v.shape[0]
+        v, f = fast_simplification.simplify(v.astype(np.float32), f.astype(np.int32), target_reduction=reduction)
+        v, f = np.asarray(v, np.float64), np.asarray(f, np.int64)
     w = AssetWriter()
     w.node(mesh=w.mesh([w.primitive(v.astype(np.float32), f.astype(np.uint32))]))
     mesh_path = tmp / f"mesh_{v.shape[0]}.glb"
     mesh_path.write_bytes(w.glb())
     video_path = tmp / "video_256.mp4"
     if not video_path.exists():
-        masks = render_framed_silhouettes(seq, f, 256).masks
+        masks = render_framed_silhouettes(seq, f0, 256).masks
         write_mp4(video_path, masks, 30.0)
     return mesh_path, video_path
 

@@ -7,28 +7,37 @@
 #   tools/train_small.sh                       # defaults below
 #   RUN=runs/small DATA=interim VAE_MIN=70 DIT_MIN=60 tools/train_small.sh
 #
-# DATA: a directory written by `rdmesh data generate`, or `interim` (clips from the data engine's
-# subject and motion generators, decimated for the CPU; see model/weights/README.md).
+# DATA: a dataset folder with train/, val/ and test/ splits of `rdmesh data generate` (made here first,
+# each split with its own seed, when missing), or `interim` (clips from the data engine's subject and
+# motion generators; the first bundle's recipe, see model/weights/README.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
 RUN=${RUN:-runs/small}
-DATA=${DATA:-interim}
+DATA=${DATA:-data/generated/small}
+JOBS=${JOBS:-2}                # data-generation worker processes
 THREADS=${THREADS:-2}
-N_TRAIN=${N_TRAIN:-600}       # training clips
+N_TRAIN=${N_TRAIN:-3000}       # training clips
 N_VAL=${N_VAL:-32}            # validation clips used during training
 N_TEST=${N_TEST:-200}         # held-out clips of the acceptance figures
-VAE_STEPS=${VAE_STEPS:-4000}
-VAE_MIN=${VAE_MIN:-70}        # wall-time cap of the VAE stage (minutes; resumable)
-DIT_STEPS=${DIT_STEPS:-4000}
-DIT_MIN=${DIT_MIN:-55}
+VAE_STEPS=${VAE_STEPS:-6000}
+VAE_LR=${VAE_LR:-1e-3}
+VAE_MIN=${VAE_MIN:-65}        # wall-time cap of the VAE stage (minutes; resumable)
+DIT_STEPS=${DIT_STEPS:-2000}
+DIT_MIN=${DIT_MIN:-45}
 OUT=${OUT:-model/weights/small.safetensors}
 T="--threads $THREADS"
+
+if [ "$DATA" != interim ]; then  # generation resumes from the shards already written
+    "$BIN/rdmesh" data generate --count "$N_TRAIN" --out "$DATA/train" --seed 1 --jobs "$JOBS"
+    "$BIN/rdmesh" data generate --count "$N_VAL" --out "$DATA/val" --seed 2 --jobs "$JOBS"
+    "$BIN/rdmesh" data generate --count "$N_TEST" --out "$DATA/test" --seed 3 --jobs "$JOBS"
+fi
 
 "$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split val --clips "$N_VAL" $T
 "$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split train --clips "$N_TRAIN" $T
 "$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split test --clips "$N_TEST" $T
-"$BIN/rdmesh" train vae --data "$DATA" --run "$RUN" --steps "$VAE_STEPS" --minutes "$VAE_MIN" \
+"$BIN/rdmesh" train vae --data "$DATA" --run "$RUN" --steps "$VAE_STEPS" --lr "$VAE_LR" --minutes "$VAE_MIN" \
     --no-sample-posterior --train-clips "$N_TRAIN" --val-clips "$N_VAL" $T
 "$BIN/rdmesh" train latents --data "$DATA" --run "$RUN" --train-clips "$N_TRAIN" --val-clips "$N_VAL" $T
 "$BIN/rdmesh" train dit --data "$DATA" --run "$RUN" --steps "$DIT_STEPS" --minutes "$DIT_MIN" \

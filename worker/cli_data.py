@@ -95,6 +95,9 @@ def _generate(count, out, seed, jobs, preset, real_share, assets, shard_size, ov
     typer.echo(f"throughput: {report.clips} clips in {report.seconds:.1f} s = {report.clips_per_second:.2f} clips/s "
                f"(T={n_frames}, {size}x{size} silhouettes, jobs={jobs}, load average {load[0]:.2f}; "
                f"setup {setup_s:.1f} s not counted)")
+    total_s = report.seconds + setup_s
+    if report.clips and total_s > 0:
+        typer.echo(f"with setup (real-asset survey): {report.clips / total_s:.2f} clips/s over {total_s:.1f} s")
     if report.cpu_per_clip > 0:
         typer.echo(f"cpu: {report.cpu_per_clip:.3f} s per clip, i.e. {jobs / report.cpu_per_clip:.1f} clips/s "
                    f"on {jobs} dedicated core(s)")
