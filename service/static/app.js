@@ -131,6 +131,7 @@ function fail(err) {
   setStatus('error', status ? `The server refused the request (HTTP ${status}).` : 'The request did not go through.');
   showError(err instanceof ApiError ? err.problem : { title: 'Something went wrong', detail: String(err) });
   busy(false);
+  if (status === 401) $('api-key').focus();
 }
 
 function busy(on) {

@@ -47,7 +47,7 @@ export class Viewer {
     this.frames = times.length;
     this.mixer = new THREE.AnimationMixer(this.model);
     this.action = this.mixer.clipAction(clip).play();
-    const box = baseBox(this.model);
+    const box = this.motionBox();
     this.centre = box.getCenter(new THREE.Vector3());
     this.radius = Math.max(box.getSize(new THREE.Vector3()).length() / 2, 1e-3);
     this.camera.near = this.radius / 100;
@@ -57,11 +57,40 @@ export class Viewer {
     return { start: this.start, end: this.end, frames: this.frames };
   }
 
+  /** Where the animation goes: 2–98 % quantiles of sampled vertices over sampled frames. */
+  motionBox(frames = 8, perFrame = 4000) {
+    this.model.updateWorldMatrix(true, true);
+    const coords = [[], [], []];
+    const v = new THREE.Vector3();
+    for (let f = 0; f < frames; f++) {
+      this.seek(this.start + ((this.end - this.start) * f) / (frames - 1));
+      for (const mesh of this.morphed) {
+        const n = mesh.geometry.attributes.position.count;
+        const step = Math.max(1, Math.floor((n * this.morphed.length) / perFrame));
+        for (let i = 0; i < n; i += step) {
+          mesh.localToWorld(mesh.getVertexPosition(i, v));
+          coords[0].push(v.x);
+          coords[1].push(v.y);
+          coords[2].push(v.z);
+        }
+      }
+    }
+    const q = (a, p) => a[Math.min(a.length - 1, Math.floor(p * a.length))];
+    const lo = [];
+    const hi = [];
+    for (const a of coords) {
+      a.sort((x, y) => x - y);
+      lo.push(q(a, 0.02));
+      hi.push(q(a, 0.98));
+    }
+    return new THREE.Box3(new THREE.Vector3(...lo), new THREE.Vector3(...hi));
+  }
+
   /** Camera on the subject's front (+Z, the video's camera) or its left side (+X, view = 90°). */
   view(name) {
     if (!this.centre) return;
     const dir = name === 'side' ? new THREE.Vector3(1, 0, 0) : new THREE.Vector3(0, 0, 1);
-    const dist = (this.radius / Math.sin(THREE.MathUtils.degToRad(this.camera.fov / 2))) * 1.05;
+    const dist = (this.radius / Math.sin(THREE.MathUtils.degToRad(this.camera.fov / 2))) * 1.1;
     this.camera.position.copy(this.centre).addScaledVector(dir, dist);
     this.camera.up.set(0, 1, 0);
     this.camera.updateProjectionMatrix();
@@ -122,15 +151,3 @@ export class Viewer {
   }
 }
 
-/** World bounding box of the meshes' own vertices (morph targets left out: the user's mesh). */
-function baseBox(root) {
-  root.updateWorldMatrix(true, true);
-  const box = new THREE.Box3();
-  const part = new THREE.Box3();
-  root.traverse((o) => {
-    if (!o.isMesh) return;
-    part.setFromBufferAttribute(o.geometry.attributes.position).applyMatrix4(o.matrixWorld);
-    box.union(part);
-  });
-  return box;
-}

@@ -119,9 +119,28 @@ const differentBytes = (a, b) => a.length !== b.length || !a.equals(b);
 async function happy(browser, logs) {
   const figures = {};
   const page = await open(browser, cfg.page, logs);
+  // Choices come from the API's schema: segmentation, and refinement once the API has it.
+  const fields = await page.evaluate(async () => {
+    const props = (await (await fetch('/openapi.json')).json()).components.schemas.AnimateParams.properties;
+    const enumOf = (s) => s && (s.enum || (s.anyOf || []).map((o) => o.enum).find(Boolean));
+    const shown = (name) => {
+      const el = document.querySelector(`[name=${name}]`);
+      return { visible: !el.closest('[hidden]'), options: Array.from(el.options || [], (o) => o.value) };
+    };
+    return {
+      segmentation: { want: enumOf(props.segmentation), ...shown('segmentation') },
+      refine: { want: enumOf(props.refine) || null, ...shown('refine') },
+    };
+  });
+  assert.deepEqual(fields.segmentation.options, fields.segmentation.want);
+  assert.equal(fields.refine.visible, fields.refine.want !== null, 'refinement offered iff the API has it');
+  if (fields.refine.want) assert.deepEqual(fields.refine.options, fields.refine.want);
+  figures.refine_offered = fields.refine.want;
+
   await page.fill('#api-key', cfg.key);
   await choose(page, cfg.mesh, cfg.video);
   await page.fill('[name=steps]', String(cfg.steps));
+  if (fields.refine.want) await page.selectOption('[name=refine]', 'off'); // a short job
   await page.waitForFunction(() => document.getElementById('input-video').readyState >= 2);
   await page.screenshot({ path: shot('idle'), fullPage: true });
 
@@ -150,6 +169,8 @@ async function happy(browser, logs) {
   figures.job_s = (Date.now() - t0) / 1000;
   const job = await page.evaluate(() => window.rdmesh.job);
   assert.equal(job.status, 'succeeded');
+  assert.equal(job.params.steps, cfg.steps);
+  if (fields.refine.want) assert.equal(job.params.refine, 'off');
   figures.stages_s = job.metrics.stages_s;
 
   // Playing: the morph weights change over time and the input video runs alongside.

@@ -76,7 +76,7 @@ def web_stack(tmp_path_factory: pytest.TempPathFactory, model_weights: Path, chr
         )
         stack.procs.append(static)
         other_origin = f"http://127.0.0.1:{port}"
-        worker = stack.start_worker(warmup=True, stage_delay_s=STAGE_DELAY_S)
+        worker = stack.start_worker(warmup=False, stage_delay_s=STAGE_DELAY_S)
         api = stack.start_api(api_keys=KEY, cors_origins=other_origin)
         wait_until(lambda: httpx.get(f"{other_origin}/static/index.html").status_code == 200, 30, "static server")
         stack.wait_worker_ready(worker)
