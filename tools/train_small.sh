@@ -26,7 +26,10 @@ VAE_MIN=${VAE_MIN:-65}        # wall-time cap of the VAE stage (minutes; resumab
 DIT_STEPS=${DIT_STEPS:-2000}
 DIT_MIN=${DIT_MIN:-45}
 OUT=${OUT:-model/weights/small.safetensors}
+INIT_FROM=${INIT_FROM:-}      # a bundle to warm-start the VAE and the DiT from (fresh optimisers)
 T="--threads $THREADS"
+INIT=()
+if [ -n "$INIT_FROM" ]; then INIT=(--init-from "$INIT_FROM"); fi
 
 if [ "$DATA" != interim ]; then  # generation resumes from the shards already written
     "$BIN/rdmesh" data generate --count "$N_TRAIN" --out "$DATA/train" --seed 1 --jobs "$JOBS"
@@ -38,10 +41,10 @@ fi
 "$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split train --clips "$N_TRAIN" $T
 "$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split test --clips "$N_TEST" $T
 "$BIN/rdmesh" train vae --data "$DATA" --run "$RUN" --steps "$VAE_STEPS" --lr "$VAE_LR" --minutes "$VAE_MIN" \
-    --no-sample-posterior --train-clips "$N_TRAIN" --val-clips "$N_VAL" $T
+    --no-sample-posterior --train-clips "$N_TRAIN" --val-clips "$N_VAL" "${INIT[@]}" $T
 "$BIN/rdmesh" train latents --data "$DATA" --run "$RUN" --train-clips "$N_TRAIN" --val-clips "$N_VAL" $T
 "$BIN/rdmesh" train dit --data "$DATA" --run "$RUN" --steps "$DIT_STEPS" --minutes "$DIT_MIN" \
-    --train-clips "$N_TRAIN" --val-clips "$N_VAL" $T
+    --train-clips "$N_TRAIN" --val-clips "$N_VAL" "${INIT[@]}" $T
 "$BIN/rdmesh" train bundle --run "$RUN" -o "$OUT"
 "$BIN/rdmesh" train eval --data "$DATA" --split test --clips "$N_TEST" --weights "$OUT" \
     --cache "$RUN" -o "$RUN/eval.json" $T
