@@ -18,7 +18,8 @@ export class Viewer {
     this.camera = new THREE.PerspectiveCamera(40, 1, 0.01, 1000);
     this.controls = new OrbitControls(this.camera, this.renderer.domElement);
     this.controls.enableDamping = true;
-    this.clock = new THREE.Clock();
+    this.timer = new THREE.Timer();
+    this.timer.connect(document); // no jump after the tab was hidden
     this.playing = false;
     this.time = 0;
     this.start = 0;
@@ -26,7 +27,7 @@ export class Viewer {
     this.onTick = () => {};
     new ResizeObserver(() => this.resize()).observe(container);
     this.resize();
-    this.renderer.setAnimationLoop(() => this.frame());
+    this.renderer.setAnimationLoop((ms) => this.frame(ms));
   }
 
   /** Show the GLB in ``buffer`` (ArrayBuffer); returns {start, end, frames} of its animation. */
@@ -101,7 +102,6 @@ export class Viewer {
 
   play() {
     this.playing = true;
-    this.clock.getDelta();
   }
 
   pause() {
@@ -138,8 +138,8 @@ export class Viewer {
     this.camera.updateProjectionMatrix();
   }
 
-  frame() {
-    const dt = this.clock.getDelta();
+  frame(ms) {
+    const dt = Math.min(this.timer.update(ms).getDelta(), 0.1);
     if (this.playing && this.action) {
       let t = this.time + dt;
       if (t > this.end) t = this.start + ((t - this.start) % Math.max(this.end - this.start, 1e-6));

@@ -301,6 +301,8 @@ try {
   const webgl = await (await browser.newPage()).evaluate(() => !!document.createElement('canvas').getContext('webgl2'));
   assert.ok(webgl, 'no WebGL2 in this Chromium');
   const figures = await { happy, errors }[scenario](browser, logs);
+  const crashes = logs.filter((l) => l.startsWith('pageerror'));
+  assert.deepEqual(crashes, [], 'uncaught errors in the page');
   console.log(JSON.stringify({ scenario, browser: browser.version(), ...figures, logs }));
 } catch (e) {
   console.error(logs.join('\n'));

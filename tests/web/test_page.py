@@ -98,6 +98,7 @@ def run_browser(scenario: str, cfg: dict[str, Any], stack: Stack, timeout_s: flo
         pytest.fail(f"browser scenario {scenario!r} failed:\n{proc.stderr[-6000:]}\n{logs}")
     figures = json.loads(proc.stdout.strip().splitlines()[-1])
     print(json.dumps({k: v for k, v in figures.items() if k != "logs"}))
+    print("\n".join(figures["logs"]))
     return figures
 
 
