@@ -11,16 +11,18 @@ Failure policy (who decides whether RQ retries):
   the job clears its own ``retries_left`` before raising, so RQ does not run it again;
 - a lost worker (its heartbeat expired, :func:`reap_abandoned`) and any unexpected exception are
   retried while ``retries_left`` lasts (``Retry(max=retries)`` at enqueue), then end ``failed`` with
-  ``worker_lost`` / ``internal_error``.
+  ``worker_lost`` / ``out_of_memory`` / ``internal_error``.
 
-Job error codes beyond DESIGN.md §6: ``canceled``, ``timeout``, ``worker_lost``, ``internal_error``,
-``inputs_missing``. This module imports no torch; the pipeline is imported inside the job.
+Job error codes beyond DESIGN.md §6: ``canceled``, ``timeout``, ``worker_lost``, ``out_of_memory``
+(retried like an unexpected exception), ``internal_error``, ``inputs_missing``. This module imports no
+torch; the pipeline is imported inside the job.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import sys
 import time
 import uuid
 from datetime import UTC, datetime, timedelta
@@ -138,7 +140,31 @@ def error_of(exc: BaseException) -> dict[str, Any]:
         }
     if isinstance(exc, InputsMissing):
         return {"code": "inputs_missing", "reason": "storage", "message": str(exc)}
+    if out_of_memory(exc):
+        return {
+            "code": "out_of_memory",
+            "reason": "allocation_failed",
+            "message": "the worker could not allocate the memory this job needs (a smaller video or mesh needs less)",
+        }
     return {"code": "internal_error", "reason": type(exc).__name__, "message": "the job failed unexpectedly"}
+
+
+#: What torch's CPU allocator raises (a plain RuntimeError) when an allocation fails.
+_TORCH_CPU_OOM = "DefaultCPUAllocator: can't allocate memory"
+
+
+def out_of_memory(exc: BaseException) -> bool:
+    """An allocation failure: ``MemoryError`` (Python, numpy, PyAV), torch's ``OutOfMemoryError`` (CUDA)
+    or the ``RuntimeError`` of its CPU allocator. Not final: a retry may run on a worker with more
+    memory free. This module never imports torch: a torch error can only come from a process that has.
+    """
+    if isinstance(exc, MemoryError):
+        return True
+    torch = sys.modules.get("torch")
+    torch_oom = getattr(torch, "OutOfMemoryError", None)
+    if isinstance(torch_oom, type) and isinstance(exc, torch_oom):
+        return True
+    return isinstance(exc, RuntimeError) and _TORCH_CPU_OOM in str(exc)
 
 
 def _final(exc: BaseException) -> bool:

@@ -1,0 +1,251 @@
+"""Reliability checks of service-anchors.md §7 that test_lifecycle.py does not make: a job that runs
+out of memory (§7.2) and SIGTERM with a stop grace shorter than the job (§7.3, short grace).
+
+Real processes throughout (tests/service/stack.py): a private redis-server, one API (uvicorn), and
+``rdmesh worker`` subprocesses; each test starts the workers it needs and stops them at its end.
+Measured figures are printed (``pytest -s``).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from collections.abc import Iterator
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import psutil
+import pytest
+
+from tests.service.stack import REPO, Api, Stack, wait_until
+from worker.pipeline import STAGES
+
+HEARTBEAT_TTL_S = 3
+TINY = {"steps": 2, "preview": False}
+TINY_OUTPUTS = ("animation.glb", "report.json")
+TERMINAL = ("succeeded", "failed", "canceled")
+STAGE_ORDER = list(STAGES)
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory, model_weights: Path) -> Iterator[Stack]:
+    if not Path("/usr/bin/redis-server").exists():
+        pytest.skip("redis-server is not installed")
+    s = Stack(
+        tmp_path_factory.mktemp("reliability"),
+        model_weights,
+        appendonly=True,
+        heartbeat_ttl_s=HEARTBEAT_TTL_S,
+        heartbeat_interval_s=0.5,
+        reaper_interval_s=1.0,
+        job_timeout_s=120,
+    )
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def api(stack: Stack) -> Api:
+    """The API, with the default retry policy (one retry)."""
+    a = stack.start_api()
+    a.wait_ready(need_worker=False)
+    return a
+
+
+@pytest.fixture
+def own_workers(stack: Stack) -> Iterator[None]:
+    """Stops, at the end of the test, every process the test started (so the next test starts clean)."""
+    first = len(stack.procs)
+    yield
+    for p in stack.procs[first:]:
+        if p.alive():
+            p.stop(timeout_s=20)
+
+
+@pytest.fixture(scope="module")
+def big_video(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """16 frames of 2048×2048 (a moving disc): a valid upload whose decoding and segmentation need
+    about 1.7 GB (measured peak RSS of ``read_frames`` + ``segment``), where the tiny video needs a
+    few MB."""
+    import numpy as np
+
+    from worker.video_out import write_mp4
+
+    size, frames = 2048, 16
+    yy, xx = np.mgrid[0:size, 0:size]
+    video = np.zeros((frames, size, size), dtype=np.uint8)
+    for t in range(frames):
+        cx = size * (0.35 + 0.3 * t / (frames - 1))
+        video[t] = (((xx - cx) ** 2 + (yy - size / 2) ** 2) <= (size / 5) ** 2) * 255
+    return write_mp4(tmp_path_factory.mktemp("big") / "big.mp4", video, 24.0)
+
+
+def _ok_outputs(stack: Stack, job_id: str, expected: tuple[str, ...]) -> None:
+    out = stack.job_dir(job_id) / "output"
+    assert sorted(p.name for p in out.iterdir()) == sorted(expected)
+    assert not (stack.job_dir(job_id) / "work").exists(), "work files of an attempt were left behind"
+
+
+def _wait_running(api: Api, job_id: str, stage: str, timeout_s: float = 120) -> dict[str, Any]:
+    """Until the job runs and has reached ``stage`` (or a later one)."""
+    want = STAGE_ORDER.index(stage)
+
+    def reached() -> dict[str, Any] | None:
+        j = api.job(job_id)
+        s = j["progress"]["stage"]
+        ok = j["status"] == "running" and s in STAGE_ORDER and STAGE_ORDER.index(s) >= want
+        return j if ok else None
+
+    return wait_until(reached, timeout_s, f"{job_id} running at {stage}")
+
+
+def _ts(iso: str) -> float:
+    return datetime.fromisoformat(iso.replace("Z", "+00:00")).timestamp()
+
+
+def _registries_empty(stack: Stack) -> None:
+    """Nothing left queued or started in RQ: no job is stuck in a non-terminal state."""
+    from rq import Queue
+
+    q = Queue("animate-small", connection=stack.redis.client(), serializer="rq.serializers.JSONSerializer")
+    assert q.count == 0, q.job_ids
+    assert q.started_job_registry.get_job_ids() == []
+
+
+# ---------------------------------------------------------------------- §7.2 MemoryError
+#: Address space a worker may add on top of what it had mapped once ready (model loaded, warm-up done):
+#: a tiny job needs a few MB of it, the 2048×2048 video about 1.7 GB.
+OOM_HEADROOM = 512 << 20
+
+
+def test_memory_error_fails_out_of_memory_and_the_same_worker_serves_the_next_job(
+    api: Api, stack: Stack, tiny_inputs: tuple[Path, Path], big_video: Path, own_workers: None
+) -> None:
+    """A real allocation failure: the worker's ``RLIMIT_AS`` is lowered (``prlimit``) to what it maps
+    once ready plus 512 MB, and a job gets a video too large to decode in that. The job fails with
+    ``out_of_memory`` (after its one retry, which starts at once), and the SAME worker process then
+    runs a tiny job to success."""
+    w = stack.start_worker(warmup=True)
+    stack.wait_worker_ready(w)
+    proc = psutil.Process(w.pid)
+    vms = proc.memory_info().vms
+    _, hard = proc.rlimit(psutil.RLIMIT_AS)
+    proc.rlimit(psutil.RLIMIT_AS, (vms + OOM_HEADROOM, hard))
+    assert proc.rlimit(psutil.RLIMIT_AS)[0] == vms + OOM_HEADROOM
+
+    mesh, video = tiny_inputs
+    r = api.submit(mesh, big_video, params=TINY)
+    assert r.status_code == 202, r.text
+    jid = r.json()["id"]
+    wait_until(lambda: api.job(jid)["status"] == "running", 60, "the big job to start")
+    t_start = time.monotonic()
+    job = api.wait_status(jid, TERMINAL, 120)
+    took = time.monotonic() - t_start
+    meta = stack.rq_job(jid).meta
+    errors = meta["errors"]
+    print(
+        f"MemoryError: RLIMIT_AS {(vms + OOM_HEADROOM) >> 20} MiB (ready VmSize {vms >> 20} MiB + 512); "
+        f"job {job['status']}/{(job['error'] or {}).get('code')} {took:.2f} s after it started, "
+        f"attempts {job['metrics']['attempts'] if job['metrics'] else meta.get('attempts')}, "
+        f"errors {[(e['code'], e['reason']) for e in errors]}"
+    )
+    assert job["status"] == "failed", job
+    assert job["error"]["code"] == "out_of_memory", job["error"]
+    assert [e["code"] for e in errors] == ["out_of_memory", "out_of_memory"], errors
+    retry_gap = _ts(meta["attempt_started_at"]) - _ts(errors[0]["at"])
+    print(f"  retry started {retry_gap:.2f} s after the first failure was recorded")
+    assert 0 <= retry_gap < 5.0
+    assert took < 60
+    assert w.alive(), w.tail()
+    assert not (stack.job_dir(jid) / "output").exists()
+
+    rss_after = proc.memory_info().rss
+    nxt = api.submit(mesh, video, params=TINY).json()["id"]
+    done = api.wait_status(nxt, TERMINAL, 120)
+    assert done["status"] == "succeeded", done["error"]
+    assert stack.rq_job(nxt).worker_name == w.name and w.alive() and psutil.Process(w.pid) == proc
+    _ok_outputs(stack, nxt, TINY_OUTPUTS)
+    print(f"  same worker (pid {w.pid}) then ran a tiny job: succeeded; RSS after the failure {rss_after >> 20} MiB")
+
+
+def test_torch_and_numpy_allocation_failures_are_out_of_memory(tmp_path: Path) -> None:
+    """The allocators' own errors under a real ``RLIMIT_AS``: numpy's ``MemoryError`` and torch's CPU
+    allocator ``RuntimeError`` are both classified ``out_of_memory`` (and a plain error is not)."""
+    import subprocess
+    import sys
+
+    script = (
+        "import json, resource, numpy, psutil, torch\n"
+        "from worker.jobs import error_of\n"
+        "vms = psutil.Process().memory_info().vms\n"
+        "resource.setrlimit(resource.RLIMIT_AS, (vms + (256 << 20), resource.RLIM_INFINITY))\n"
+        "codes = []\n"
+        "for alloc in (lambda: numpy.empty(1 << 30), lambda: torch.empty(1 << 30), lambda: 1 / 0):\n"
+        "    try:\n"
+        "        alloc()\n"
+        "    except Exception as exc:\n"
+        "        codes.append([isinstance(exc, MemoryError), isinstance(exc, RuntimeError), error_of(exc)['code']])\n"
+        "print(json.dumps(codes))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=str(REPO))
+    assert out.returncode == 0, out.stderr
+    codes = json.loads(out.stdout.splitlines()[-1])
+    assert codes == [
+        [True, False, "out_of_memory"],  # numpy
+        [False, True, "out_of_memory"],  # torch
+        [False, False, "internal_error"],
+    ], codes
+
+
+# ---------------------------------------------------------------------- §7.3 SIGTERM, short grace
+STOP_GRACE_S = 1.0
+
+
+def test_sigterm_with_a_short_grace_then_sigkill_is_retried_on_the_other_worker(
+    api: Api, stack: Stack, tiny_inputs: tuple[Path, Path], own_workers: None
+) -> None:
+    """Compose's stop: SIGTERM (warm shutdown: RQ lets the job go on), then SIGKILL after a stop grace
+    of 1 s, far shorter than the ~8 s the job has left (1 s at each stage boundary). The job's
+    heartbeat stops, the reaper retries it, the second worker runs it to success; a second job,
+    submitted meanwhile, also succeeds; nothing is left queued or started; exactly one set of outputs."""
+    workers = [stack.start_worker(stage_delay_s=1.0), stack.start_worker(stage_delay_s=1.0)]
+    for w in workers:
+        stack.wait_worker_ready(w)
+    jid = api.submit(*tiny_inputs, params={**TINY, "seed": 1}).json()["id"]
+    _wait_running(api, jid, "decode_video")
+    victim = stack.runner_of(jid)
+    (other,) = [w for w in workers if w is not victim]
+    behind = api.submit(*tiny_inputs, params={**TINY, "seed": 2}).json()["id"]
+
+    victim.signal(signal.SIGTERM)
+    time.sleep(STOP_GRACE_S)
+    at_kill = api.job(jid)
+    assert victim.alive() and at_kill["status"] == "running", (at_kill, victim.tail())
+    victim.kill9()
+    t_kill = time.monotonic()
+    wait_until(
+        lambda: (j := api.job(jid))["status"] != "running" or j["metrics"]["attempts"] >= 2,
+        30,
+        "the killed job to be retried",
+    )
+    detected = time.monotonic() - t_kill
+    job = api.wait_status(jid, TERMINAL, 120)
+    queued = api.wait_status(behind, TERMINAL, 120)
+    total = time.monotonic() - t_kill
+    print(
+        f"SIGTERM + SIGKILL after {STOP_GRACE_S:.0f} s (killed at stage {at_kill['progress']['stage']}): "
+        f"retried {detected:.1f} s after the kill, {job['status']} {total:.1f} s after it; "
+        f"the job behind it {queued['status']}"
+    )
+    assert victim.popen.returncode == -signal.SIGKILL
+    assert job["status"] == "succeeded" and job["metrics"]["attempts"] == 2, job
+    assert stack.rq_job(jid).meta["errors"][0]["code"] == "worker_lost"
+    assert stack.rq_job(jid).worker_name == other.name
+    assert queued["status"] == "succeeded" and queued["metrics"]["attempts"] == 1, queued
+    assert detected < HEARTBEAT_TTL_S + 10
+    _ok_outputs(stack, jid, TINY_OUTPUTS)
+    _ok_outputs(stack, behind, TINY_OUTPUTS)
+    _registries_empty(stack)
+    assert other.alive(), other.tail()
