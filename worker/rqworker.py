@@ -56,6 +56,8 @@ class AnimationWorker(SimpleWorker):
         self._current_lock = threading.Lock()
         self._stop_beating = threading.Event()
         self._beater: threading.Thread | None = None
+        #: Jobs this worker ran (in memory: RQ keeps its success/failure counts only in Redis).
+        self.executed_jobs = 0
 
     # RQ uses this TTL for the execution entry when a job starts; ours is short because we refresh it.
     def get_heartbeat_ttl(self, job: Any, working_time: float = 0.0) -> int:
@@ -81,6 +83,7 @@ class AnimationWorker(SimpleWorker):
             self._beat()  # the short TTL starts now
             self.perform_job(job, queue, execution)
         finally:
+            self.executed_jobs += 1
             with self._current_lock:
                 self._current = None
         self.set_state(WorkerStatus.IDLE)
@@ -240,7 +243,9 @@ def run_worker(
             worker.work(burst=burst, max_jobs=left, logging_level=logging_level)
         except Exception as exc:  # noqa: BLE001 - e.g. Redis down during register_birth
             log.error("worker loop failed: %s", exc)
-        done += worker.successful_job_count + worker.failed_job_count
+        # Not successful_job_count + failed_job_count: RQ increments those in Redis only, so they stay
+        # 0 here and --max-jobs never ended the process (the loop restarted after every N jobs).
+        done += worker.executed_jobs
         if (
             burst
             or worker._shutdown_requested_date is not None

@@ -14,7 +14,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -47,12 +47,12 @@ def wait_until(predicate: Callable[[], Any], timeout_s: float, what: str, interv
     raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what} (last error: {last_exc!r})")
 
 
-def rss_bytes(pid: int) -> int:
-    """Resident set size of a process (Linux /proc)."""
+def rss_bytes(pid: int, field: str = "VmRSS") -> int:
+    """Resident set size of a process (Linux /proc); ``field="RssAnon"``: its anonymous part only."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith(f"{field}:"):
             return int(line.split()[1]) * 1024
-    raise RuntimeError(f"no VmRSS for pid {pid}")
+    raise RuntimeError(f"no {field} for pid {pid}")
 
 
 class Proc:
@@ -217,8 +217,11 @@ class Stack:
         assert proc.alive(), proc.tail()
         return api
 
-    def start_worker(self, *, warmup: bool = False, **settings: Any) -> Proc:
-        """An ``rdmesh worker`` named like its log file (a job's RQ ``worker_name`` says who runs it)."""
+    def start_worker(self, *, warmup: bool = False, args: Sequence[str] = (), **settings: Any) -> Proc:
+        """An ``rdmesh worker`` named like its log file (a job's RQ ``worker_name`` says who runs it).
+
+        ``args``: more command-line options of ``rdmesh worker`` (``["--max-jobs", "50"]``).
+        """
         name = self._name("worker")
         cmd = [
             sys.executable,
@@ -229,6 +232,7 @@ class Stack:
             "INFO",
             "--name",
             name,
+            *args,
         ]
         proc = Proc(name, cmd, self.env(warmup=str(warmup).lower(), **settings), self.logs)
         self.procs.append(proc)

@@ -1,5 +1,6 @@
 """Reliability checks of service-anchors.md §7 that test_lifecycle.py does not make: a job that runs
-out of memory (§7.2) and SIGTERM with a stop grace shorter than the job (§7.3, short grace).
+out of memory (§7.2), SIGTERM with a stop grace shorter than the job (§7.3, short grace), and a soak
+of 200 jobs on a worker recycled with ``--max-jobs`` (§7.11).
 
 Real processes throughout (tests/service/stack.py): a private redis-server, one API (uvicorn), and
 ``rdmesh worker`` subprocesses; each test starts the workers it needs and stops them at its end.
@@ -8,8 +9,10 @@ Measured figures are printed (``pytest -s``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
+import threading
 import time
 from collections.abc import Iterator
 from datetime import datetime
@@ -19,7 +22,7 @@ from typing import Any
 import psutil
 import pytest
 
-from tests.service.stack import REPO, Api, Stack, wait_until
+from tests.service.stack import REPO, Api, Proc, Stack, rss_bytes, wait_until
 from worker.pipeline import STAGES
 
 HEARTBEAT_TTL_S = 3
@@ -249,3 +252,153 @@ def test_sigterm_with_a_short_grace_then_sigkill_is_retried_on_the_other_worker(
     _ok_outputs(stack, behind, TINY_OUTPUTS)
     _registries_empty(stack)
     assert other.alive(), other.tail()
+
+
+# ---------------------------------------------------------------------- §7.11 soak
+SOAK_JOBS = 200
+MAX_JOBS = 50
+
+
+def test_max_jobs_ends_the_worker_after_n_jobs(
+    api: Api, stack: Stack, tiny_inputs: tuple[Path, Path], own_workers: None
+) -> None:
+    """``rdmesh worker --max-jobs 2`` runs two jobs, then exits 0 for its supervisor to start a fresh
+    process; a third job stays queued for that process (here canceled, so later tests start clean)."""
+    w = stack.start_worker(args=["--max-jobs", "2"])
+    stack.wait_worker_ready(w)
+    ids = [api.submit(*tiny_inputs, params={**TINY, "seed": i}).json()["id"] for i in range(3)]
+    for jid in ids[:2]:
+        job = api.wait_status(jid, TERMINAL, 120)
+        assert job["status"] == "succeeded" and stack.rq_job(jid).worker_name == w.name, job
+    assert w.wait(30) == 0, w.tail()
+    assert "restarting" not in w.log_path.read_text(errors="replace"), w.tail()
+    assert api.job(ids[2])["status"] == "queued"
+    assert api.client.delete(f"/jobs/{ids[2]}").status_code == 200
+    assert api.wait_status(ids[2], TERMINAL, 10)["status"] == "canceled"
+    _registries_empty(stack)
+
+
+class Supervisor:
+    """Starts ``rdmesh worker --max-jobs N`` again whenever it exits, as compose's ``restart:
+    unless-stopped`` does in production. (``rdmesh serve`` also restarts a worker that exits, but it
+    starts its own Redis and API and passes no ``--max-jobs``, so the test plays the supervisor.)
+    It stops after ``generations`` workers, so that no fifth one loads the model for nothing."""
+
+    def __init__(self, stack: Stack, max_jobs: int, generations: int) -> None:
+        self.stack = stack
+        self.max_jobs = max_jobs
+        self.limit = generations
+        self.generations: list[Proc] = []
+        self.exit_codes: list[int] = []
+        self.ready_rss: list[int] = []
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="supervisor", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set() and len(self.generations) < self.limit:
+                w = self.stack.start_worker(warmup=True, args=["--max-jobs", str(self.max_jobs)])
+                self.generations.append(w)
+                self.stack.wait_worker_ready(w)
+                self.ready_rss.append(psutil.Process(w.pid).memory_info().rss)
+                while w.alive() and not self._stop.is_set():
+                    time.sleep(0.05)
+                if not w.alive():
+                    self.exit_codes.append(w.wait(5))
+        except BaseException as exc:  # noqa: BLE001 - reported by the test
+            self.error = exc
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=300)
+
+    def by_name(self, name: str) -> Proc:
+        return next(w for w in self.generations if w.name == name)
+
+
+@pytest.mark.slow  # 200 model runs + 4 model loads: ~4 min on an idle 2-core machine, far more on a busy one
+def test_soak_200_jobs_on_a_recycled_worker(
+    api: Api, stack: Stack, tiny_inputs: tuple[Path, Path], own_workers: None
+) -> None:
+    """200 sequential tiny jobs on one SimpleWorker started with ``--max-jobs 50`` and restarted when it
+    exits (:class:`Supervisor`). Each generation serves exactly 50 jobs and exits 0. Its memory after
+    its first job (just after each recycle) and after its 49th (the last one it surely is still alive
+    for) stays within 10 % of the first generation's. Every job id succeeds exactly once (one
+    attempt, one set of outputs); nothing fails, retries or stays queued.
+
+    The bound is checked on the anonymous part of the RSS (heap, tensors: what a leak grows; with no
+    swap the kernel cannot page it out). The whole RSS is printed too: its file-backed part (the
+    mapped torch and numba libraries, ~1/3 of it) moves with the kernel's page reclaim, not with the
+    worker (two fresh workers measured 525 and 579 MiB after the same job on this machine).
+    """
+    n_gen = SOAK_JOBS // MAX_JOBS
+    sup = Supervisor(stack, MAX_JOBS, n_gen)
+    sup.start()
+    outcomes_before = _outcomes(stack)
+    ids: list[str] = []
+    runner: dict[str, str] = {}
+    mem: dict[str, dict[int, tuple[int, int]]] = {}  # worker -> {ordinal of its job: (RSS, anonymous RSS)}
+    t0 = time.monotonic()
+    try:
+        for i in range(SOAK_JOBS):
+            r = api.submit(*tiny_inputs, params={**TINY, "seed": i})
+            assert r.status_code == 202, r.text
+            jid = r.json()["id"]
+            ids.append(jid)
+            job = api.wait_status(jid, TERMINAL, 300)
+            assert job["status"] == "succeeded", (i, job["error"])
+            name = stack.rq_job(jid).worker_name
+            runner[jid] = name
+            k = sum(1 for j in ids if runner[j] == name)
+            pid = sup.by_name(name).pid
+            with contextlib.suppress(psutil.NoSuchProcess, FileNotFoundError, ProcessLookupError):
+                # after its 50th job the worker exits: nothing to measure then
+                mem.setdefault(name, {})[k] = (psutil.Process(pid).memory_info().rss, rss_bytes(pid, "RssAnon"))
+            assert sup.error is None, sup.error
+        elapsed = time.monotonic() - t0
+        wait_until(lambda: len(sup.exit_codes) >= n_gen, 120, "the last generation to exit")
+    finally:
+        sup.stop()
+    assert sup.error is None, sup.error
+    gens = [w.name for w in sup.generations]
+
+    def mib(values: list[int]) -> list[int]:
+        return [v >> 20 for v in values]
+
+    first = [mem[g][1] for g in gens]
+    late = [mem[g][MAX_JOBS - 1] for g in gens]
+    anon = [mib([a for _, a in mem[g].values()]) for g in gens]
+    print(
+        f"soak: {SOAK_JOBS} jobs in {elapsed:.0f} s ({elapsed / SOAK_JOBS:.2f} s/job, {n_gen - 1} recycles); "
+        f"exit codes {sup.exit_codes}\n"
+        f"  RSS MiB when ready {mib(sup.ready_rss)}, after job 1 {mib([r for r, _ in first])}, "
+        f"after job {MAX_JOBS - 1} {mib([r for r, _ in late])}\n"
+        f"  anonymous RSS MiB after job 1 {mib([a for _, a in first])}, "
+        f"after job {MAX_JOBS - 1} {mib([a for _, a in late])}, "
+        f"min-max per generation {[(min(a), max(a)) for a in anon]}"
+    )
+    assert len(set(ids)) == SOAK_JOBS
+    assert [sum(1 for j in ids if runner[j] == g) for g in gens] == [MAX_JOBS] * n_gen
+    assert sup.exit_codes == [0] * n_gen
+    for values in ([a for _, a in first], [a for _, a in late]):
+        assert all(abs(v - values[0]) <= 0.10 * values[0] for v in values), mib(values)
+    for jid in ids:
+        job = api.job(jid)
+        assert job["status"] == "succeeded" and job["metrics"]["attempts"] == 1, job
+        _ok_outputs(stack, jid, TINY_OUTPUTS)
+    after = _outcomes(stack)
+    assert after.get("succeeded", 0) - outcomes_before.get("succeeded", 0) == SOAK_JOBS
+    others = {k: v for k, v in after.items() if k != "succeeded"}
+    assert others == {k: v for k, v in outcomes_before.items() if k != "succeeded"}, "a soak job failed or retried"
+    _registries_empty(stack)
+
+
+def _outcomes(stack: Stack) -> dict[str, int]:
+    from worker.jobs import metrics_key
+
+    raw = stack.redis.client().hgetall(metrics_key("outcomes"))
+    return {k.decode(): int(v) for k, v in raw.items()}
