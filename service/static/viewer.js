@@ -139,7 +139,7 @@ export class Viewer {
   }
 
   frame(ms) {
-    const dt = Math.min(this.timer.update(ms).getDelta(), 0.1);
+    const dt = Math.min(this.timer.update(ms).getDelta(), 0.25);
     if (this.playing && this.action) {
       let t = this.time + dt;
       if (t > this.end) t = this.start + ((t - this.start) % Math.max(this.end - this.start, 1e-6));

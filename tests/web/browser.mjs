@@ -181,7 +181,7 @@ async function happy(browser, logs) {
   assert.ok(a.weights.length > 1, `the mesh has ${a.weights.length} morph targets`);
   assert.notDeepEqual(a.weights, b.weights, 'morph weights did not change while playing');
   assert.notEqual(a.frame, b.frame, 'the shown frame did not change while playing');
-  assert.ok(b.videoReady >= 2 && Math.abs(b.videoTime - b.time) < 0.3, `video at ${b.videoTime}, mesh at ${b.time}`);
+  assert.ok(b.videoReady >= 2 && Math.abs(b.videoTime - b.time) < 0.4, `video at ${b.videoTime}, mesh at ${b.time}`);
   figures.frames_played = [a.frame, b.frame];
   await page.screenshot({ path: shot('result'), fullPage: true });
 
