@@ -54,6 +54,9 @@ def animate(
     mesh: Annotated[Path, typer.Argument(help="The static mesh: .glb or .gltf with embedded buffers.")],
     video: Annotated[Path, typer.Argument(help="The motion: .mp4, .mov, .webm or .gif.")],
     out: Annotated[Path, typer.Option("-o", "--out", help="The animated GLB to write.")] = Path("animation.glb"),
+    preset: Annotated[
+        str, typer.Option(help="small (the bundled CPU model) or official (released checkpoints + Wan2.2).")
+    ] = "small",
     steps: Annotated[int | None, typer.Option(help="Sampler grid points (default: the preset's).")] = None,
     cfg_scale: Annotated[float | None, typer.Option(help="Classifier-free guidance scale.")] = None,
     seed: Annotated[int, typer.Option(help="Random seed: same seed, same result.")] = 0,
@@ -74,6 +77,7 @@ def animate(
     from worker.pipeline import animate as run
 
     params = _params(
+        preset=preset,
         steps=steps,
         cfg_scale=cfg_scale,
         seed=seed,

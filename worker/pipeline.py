@@ -112,6 +112,11 @@ def get_runner(preset: str = "small", device: str = "cpu", weights: str | Path |
         device = "cuda" if torch.cuda.is_available() else "cpu"
     key = (preset, device)
     if key not in _RUNNERS:
+        if preset == "official":  # the released checkpoints + Wan2.2 from local directories (worker/official.py)
+            from worker.official import official_runner
+
+            _RUNNERS[key] = official_runner(device, weights)
+            return _RUNNERS[key]
         if preset != "small":
             raise InvalidParameters("preset_unavailable", f"preset {preset!r} needs its checkpoints configured")
         path = Path(weights or os.environ.get("RDMESH_WEIGHTS", BUNDLED_WEIGHTS))
@@ -153,6 +158,8 @@ def animate(
         probe_video(video_path)  # refuse a bad video before the model is loaded
 
     # Frames and framing come from the preset; the model itself is loaded only once the inputs passed.
+    if runner is None and params.preset == "official":  # T comes from its checkpoint's training_config.json
+        runner = get_runner(params.preset, params.device)
     cfg = runner.cfg if runner is not None else preset(params.preset)
     T, S = cfg.T, cfg.image_size
 
@@ -178,6 +185,8 @@ def animate(
 
     with clock.stage("model"):
         runner = runner or get_runner(params.preset, params.device)
+        # A Wan video encoder (official preset) sees the RGB frames with the subject over black.
+        video_kw = {"video_rgb": _over_black(clip.rgb, seg.masks, T)} if cfg.video_encoder == "wan" else {}
         rot = yaw_matrix(-params.view)  # into the model's frame: the video camera becomes the front camera
         centre = mesh.welded_vertices.mean(axis=0)
         cond = (mesh.welded_vertices - centre) @ rot.T + centre
@@ -192,14 +201,15 @@ def animate(
                 f"{cond.shape[0]} welded vertices: animated through a {proxy.vertices.shape[0]}-vertex proxy"
             )
             model_out = runner.animate(
-                proxy.vertices, proxy.faces, sil, steps=params.steps, cfg_scale=params.cfg_scale, seed=params.seed
+                proxy.vertices, proxy.faces, sil, steps=params.steps, cfg_scale=params.cfg_scale, seed=params.seed,
+                **video_kw,
             )
             view_faces = proxy.faces
             welded = proxy.transfer(model_out.frames[keep], cond)
             welded_nj = proxy.transfer(model_out.frames_no_jump[keep], cond)
         else:
             model_out = runner.animate(
-                cond, faces, sil, steps=params.steps, cfg_scale=params.cfg_scale, seed=params.seed
+                cond, faces, sil, steps=params.steps, cfg_scale=params.cfg_scale, seed=params.seed, **video_kw
             )
             view_faces = faces
             welded, welded_nj = model_out.frames[keep], model_out.frames_no_jump[keep]
@@ -257,6 +267,12 @@ def animate(
     tmp.write_text(json.dumps(report, indent=2))
     tmp.replace(paths.report)
     return Result(paths=paths, report=report, frames=frames, times=times, frames_no_jump=frames_nj)
+
+
+def _over_black(rgb: np.ndarray, masks: np.ndarray, T: int) -> np.ndarray:
+    """Frames (n, H, W, 3) uint8 composited over black by their masks (n, H, W); the last repeated up to T."""
+    out = np.round(rgb.astype(np.float32) * masks[..., None]).astype(np.uint8)
+    return np.concatenate([out, np.repeat(out[-1:], T - len(out), axis=0)]) if len(out) < T else out
 
 
 def _unique_frames(indices: np.ndarray) -> np.ndarray:

@@ -104,8 +104,13 @@ class ModelRunner:
         steps: int | None = None,
         cfg_scale: float | None = None,
         seed: int = 0,
+        video_rgb: np.ndarray | None = None,
     ) -> ModelOutput:
-        """cond (N, 3) welded mesh, faces (F, 3), silhouettes (T, S, S) framed masks -> :class:`ModelOutput`."""
+        """cond (N, 3) welded mesh, faces (F, 3), silhouettes (T, S, S) framed masks -> :class:`ModelOutput`.
+
+        A Wan video encoder (``cfg.video_encoder == "wan"``, the official preset) takes the RGB frames
+        ``video_rgb`` (>= T, H, W, 3) uint8 instead of the silhouettes.
+        """
         import time
 
         cfg = self.cfg
@@ -133,8 +138,13 @@ class ModelRunner:
             timings["encode_mesh"] = time.perf_counter() - t0
 
             t0 = time.perf_counter()
-            masks = torch.as_tensor(silhouettes, dtype=torch.float32, device=self.device)[None]  # (1, T, S, S)
-            video = self.video_encoder(masks)  # (1, L_v, V)
+            if cfg.video_encoder == "wan":
+                if video_rgb is None:
+                    raise ValueError("the Wan video encoder needs the RGB frames (video_rgb)")
+                video = self.video_encoder(video_rgb).to(self.device)  # (1, L_v, V)
+            else:
+                masks = torch.as_tensor(silhouettes, dtype=torch.float32, device=self.device)[None]  # (1, T, S, S)
+                video = self.video_encoder(masks)  # (1, L_v, V)
             timings["encode_video"] = time.perf_counter() - t0
 
             t0 = time.perf_counter()

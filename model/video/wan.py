@@ -338,14 +338,16 @@ class WanVideoEncoder:
         self.models = models
         self.num_frames = num_frames
         self.size = size
+        if not 0 <= block < len(models.transformer.blocks):
+            raise WanUnavailable(f"block {block} outside the Wan transformer's {len(models.transformer.blocks)} blocks")
         self.block = block
         ctx = load_context_null() if context is None else context
-        p = next(models.transformer.parameters())
+        p = models.transformer.patch_embedding.weight  # bf16 on the GPU (diffusers keeps a few modules fp32)
         self.context = pad_context(ctx).to(device=p.device, dtype=p.dtype)  # (1, TEXT_LEN, text_dim)
 
     @property
     def device(self) -> torch.device:
-        return next(self.models.transformer.parameters()).device
+        return self.models.transformer.patch_embedding.weight.device
 
     @property
     def width(self) -> int:
@@ -357,7 +359,7 @@ class WanVideoEncoder:
     def encode_clip(self, clip: torch.Tensor) -> torch.Tensor:
         """clip (B, 3, T + 1, S, S) in [-1, 1] → features (B, L, D) float32 (float16 round trip)."""
         latents = encode_latents(self.models.vae, clip.to(self.device, torch.float32))
-        latents = latents.to(next(self.models.transformer.parameters()).dtype)
+        latents = latents.to(self.models.transformer.patch_embedding.weight.dtype)
         ctx = self.context.expand(latents.shape[0], -1, -1)
         feats = block_features(self.models.transformer, latents, ctx, self.block)
         return feats.float().cpu().to(torch.float16).float()

@@ -227,3 +227,18 @@ def test_load_refuses_other_architectures_and_missing_folders(tiny_dir, tmp_path
         wan.load_wan(tmp_path / "nowhere")
     with pytest.raises(wan.WanUnavailable, match="transformer/config.json"):
         wan.load_wan(tmp_path)
+
+
+def test_bfloat16_load_keeps_diffusers_float32_modules_and_runs(tiny_dir, models):
+    """The GPU dtype plan (bf16 weights, time embedding / modulation / norms in fp32), exercised on the CPU."""
+    bf = wan.load_wan(tiny_dir, dtype=torch.bfloat16, transformer_config=TINY_TRANSFORMER, vae_config=TINY_VAE)
+    tr = bf.transformer
+    assert tr.patch_embedding.weight.dtype == torch.bfloat16 and tr.blocks[0].attn1.to_q.weight.dtype == torch.bfloat16
+    assert tr.scale_shift_table.dtype == torch.float32
+    assert next(tr.condition_embedder.time_embedder.parameters()).dtype == torch.float32
+    assert next(bf.vae.parameters()).dtype == torch.float32
+    frames = np.random.default_rng(1).integers(0, 256, size=(8, 64, 64, 3), dtype=np.uint8)
+    got = wan.WanVideoEncoder(bf, num_frames=8, size=64, block=1)(frames)
+    ref = wan.WanVideoEncoder(models, num_frames=8, size=64, block=1)(frames)
+    assert got.dtype == torch.float32 and torch.isfinite(got).all()
+    assert (got - ref).abs().max() < 0.1 * ref.abs().max()  # bf16 rounding, same computation
