@@ -83,6 +83,8 @@ def vae_cmd(
         max_minutes=minutes,
         bf16=bf16,
         seed=seed,
+        sample_posterior=sample_posterior,
+        init_from=init_from,
     )
     stage_vae(run, data, tc, train_clips, val_clips)
 
@@ -131,6 +133,7 @@ def dit_cmd(
         max_minutes=minutes,
         bf16=bf16,
         seed=seed,
+        init_from=init_from,
     )
     stage_dit(run, data, tc, train_clips, val_clips)
 

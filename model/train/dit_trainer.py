@@ -176,6 +176,12 @@ def train_dit(
             encoder.load_state_dict(b.video_encoder.state_dict())
         log.log("start", config=cfg.to_dict(), encoder=dataclasses.asdict(enc_cfg),
                 train=dataclasses.asdict(tc), n_train=len(train), n_val=len(val))
+        if tc.init_from and val:
+            # the warm start is a candidate too: a run that never beats it keeps it as its best
+            v = validate_dit(cfg, vae, dit, encoder, stats, val_latents, val, tc.val_gen_clips, tc)
+            log.log("val", step=0, elapsed_s=0.0, **v)
+            best_score = v.get("gen_eucd", v["flow_loss"])
+            save_checkpoint(best, {"dit": dit.state_dict(), "encoder": encoder.state_dict(), "step": 0, "val": v})
     x_train = stats.scale(train_latents)
 
     def state() -> dict:

@@ -124,6 +124,12 @@ def train_vae(
 
             vae.load_state_dict(load_bundle(tc.init_from).vae.state_dict())
         log.log("start", config=cfg.to_dict(), train=dataclasses.asdict(tc), n_train=len(train), n_val=len(val))
+        if tc.init_from and val:
+            # the warm start is a candidate too: a run that never beats it keeps it as its best
+            v = validate_vae(vae, cfg, val, bf16=tc.bf16)
+            log.log("val", step=0, elapsed_s=0.0, **v)
+            best_score = v["eucd"]
+            save_checkpoint(best, {"model": vae.state_dict(), "step": 0, "val": v, "config": cfg.to_json()})
 
     def state() -> dict:
         return {

@@ -348,3 +348,47 @@ def test_warm_start_from_a_bundle(trained, clips, tmp_path):
                          clips[4:], tmp_path / "d", tc, progress=False)
     torch.testing.assert_close(_params(dit), _params(t["dit"]), rtol=0, atol=0)
     torch.testing.assert_close(_params(enc), _params(t["enc"]), rtol=0, atol=0)
+
+
+#################################################################################
+#                               Warm starts                                     #
+#################################################################################
+
+
+def test_dit_warm_start_is_validated_and_kept_when_not_beaten(trained, clips, tmp_path):
+    """init_from loads the bundle's DiT + encoder, validates them at step 0 and keeps them as the best."""
+    t = trained
+    path = save_bundle(tmp_path / "b.safetensors", t["cfg"], t["vae"], t["dit"], t["enc"], t["stats"],
+                       dtype=torch.float32)
+    run = tmp_path / "warm"
+    tc = dataclasses.replace(t["tc"], steps=0, init_from=str(path))
+    args = (t["cfg"], t["enc_cfg"], t["vae"], t["stats"], t["lat"][:4], clips[:4], t["lat"][4:], clips[4:], run)
+    dit, enc = train_dit(*args, tc, progress=False)
+    vals = [r for r in read_jsonl(run / "dit_log.jsonl") if r["kind"] == "val"]
+    assert [r["step"] for r in vals] == [0]
+    for k, v in t["dit"].state_dict().items():
+        assert torch.equal(dit.state_dict()[k], v), k
+    assert load_checkpoint(run / "dit_best.pt")["step"] == 0
+
+
+def test_vae_cli_passes_init_from_and_posterior_choice(tmp_path):
+    """`rdmesh train vae --init-from B --no-sample-posterior` warm-starts from B (found once ignored)."""
+    from typer.testing import CliRunner
+
+    from model.train.pipeline import run_config
+    from worker.cli import app
+    from worker.pipeline import BUNDLED_WEIGHTS
+
+    run = tmp_path / "run"
+    run_config(run)  # the small preset: the bundled weights' architecture
+    res = CliRunner().invoke(app, ["train", "vae", "--data", "toy", "--run", str(run), "--steps", "0",
+                                   "--init-from", str(BUNDLED_WEIGHTS), "--no-sample-posterior",
+                                   "--train-clips", "1", "--val-clips", "1", "--threads", "1"])
+    assert res.exit_code == 0, res.output
+    log = read_jsonl(run / "vae_log.jsonl")
+    start = next(r for r in log if r["kind"] == "start")
+    assert start["train"]["init_from"] == str(BUNDLED_WEIGHTS) and start["train"]["sample_posterior"] is False
+    assert [r["step"] for r in log if r["kind"] == "val"] == [0]
+    best = load_checkpoint(run / "vae_best.pt")["model"]
+    for k, v in load_bundle(BUNDLED_WEIGHTS).vae.state_dict().items():
+        assert torch.equal(best[k], v), k
