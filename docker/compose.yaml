@@ -1,6 +1,8 @@
 # The service on one or more machines: Redis (AOF), the API, CPU workers, and a GPU worker profile.
 #   docker compose -f docker/compose.yaml up --build            # API on :8000, 2 CPU workers
 #   docker compose -f docker/compose.yaml --profile gpu up      # plus a GPU worker (NVIDIA toolkit)
+#     for the official preset: RDMESH_OFFICIAL_HOST_DIR (released R-DMesh checkpoints, official layout
+#     or an `rdmesh import-official` file's folder) and RDMESH_WAN_HOST_DIR (Wan2.2-TI2V-5B-Diffusers)
 # Storage is one named volume shared by the API and the workers; on several machines mount the same
 # shared filesystem (NFS, ...) at /data instead, and point RDMESH_REDIS_URL at one Redis.
 name: rdmesh
@@ -94,6 +96,14 @@ services:
     environment:
       <<: *env
       RDMESH_DEVICE: cuda
+      # the official preset's files, read-only, never downloaded (docs/official-path.md)
+      RDMESH_OFFICIAL_CHECKPOINTS: /models/rdmesh
+      RDMESH_WAN_DIR: /models/wan
+      HF_HUB_OFFLINE: "1"
+    volumes:
+      - storage:/data
+      - ${RDMESH_OFFICIAL_HOST_DIR:-../models/R-DMesh}:/models/rdmesh:ro
+      - ${RDMESH_WAN_HOST_DIR:-../models/Wan2.2-TI2V-5B-Diffusers}:/models/wan:ro
     deploy:
       resources:
         reservations:

@@ -4,8 +4,8 @@ Settings (environment variables, the same ``RDMESH_`` namespace as the worker's 
 
 - ``RDMESH_OFFICIAL_CHECKPOINTS``: the official checkpoint directory (the repository root holding
   ``ckpts/``, or ``ckpts/`` itself; official-format.md §1.1) **or** a file written by
-  ``rdmesh import-official``. The ``--weights`` option / ``RDMESH_WEIGHTS`` of a worker whose preset
-  is ``official`` is taken instead when given.
+  ``rdmesh import-official`` (or a folder holding just that one file). The ``--weights`` option /
+  ``RDMESH_WEIGHTS`` of a worker whose preset is ``official`` is taken instead when given.
 - ``RDMESH_WAN_DIR``: the diffusers-format Wan2.2-TI2V-5B folder (``transformer/``, ``vae/``).
 - ``RDMESH_WAN_BLOCK``: the Wan block whose output conditions the DiT (default 10 = ``layer_10``).
 - ``RDMESH_WAN_ARCH``: optional JSON file ``{"transformer": {...}, "vae": {...}}`` with the diffusers
@@ -63,8 +63,13 @@ def load_official_checkpoints(path: str | Path):  # -> model.weights.LoadedModel
     if path.is_file():
         return load_model(path)
     ckpts = next((c for c in (path / "ckpts", path) if (c / "rf_model").is_dir()), None)
+    imported = sorted(path.glob("*.safetensors")) if path.is_dir() else []
+    if ckpts is None and len(imported) == 1:  # a folder holding one `rdmesh import-official` file
+        return load_model(imported[0])
     if ckpts is None:
-        raise OfficialCheckpointError(f"{path}: no ckpts/rf_model directory (the official layout)")
+        raise OfficialCheckpointError(
+            f"{path}: no ckpts/rf_model directory (the official layout) and not one imported .safetensors file"
+        )
     rf_dir = ckpts / "rf_model" / "rdmeshdit"
     cfg_path = rf_dir / "training_config.json"
     try:

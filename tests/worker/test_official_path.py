@@ -135,7 +135,8 @@ def test_cli_animate_preset_official_writes_a_valid_glb(settings, gltf_validator
 
     out = tmp_path / "ball.glb"
     result = CliRunner().invoke(
-        app, ["animate", str(settings["mesh"]), str(VIDEO), "-o", str(out), "--preset", "official", "--no-progress"]
+        app, ["animate", str(settings["mesh"]), str(VIDEO), "-o", str(out), "--preset", "official", "--steps", "4",
+              "--no-progress"]
     )
     assert result.exit_code == 0, result.output
     report = json.loads(out.with_name("ball_report.json").read_text())
@@ -184,3 +185,21 @@ def test_wrong_wan_width_is_refused(settings, monkeypatch, tmp_path):
     with pytest.raises(InvalidParameters, match="32|16") as exc:
         pipeline.get_runner("official", "cpu")
     assert exc.value.reason == "weights_missing"
+
+
+def test_an_imported_weights_file_serves_as_the_checkpoint(settings, monkeypatch, tmp_path):
+    """`rdmesh import-official`'s format: the same networks from a file, or a folder holding just it."""
+    from model.weights import save_model
+    from worker import pipeline
+    from worker.official import load_official_checkpoints
+
+    loaded = load_official_checkpoints(settings["RDMESH_OFFICIAL_CHECKPOINTS"])
+    folder = tmp_path / "imported"
+    path = save_model(folder / "official.safetensors", loaded.config, loaded.vae, loaded.dit, loaded.stats)
+    for where in (path, folder):
+        monkeypatch.setenv("RDMESH_OFFICIAL_CHECKPOINTS", str(where))
+        pipeline._RUNNERS.clear()
+        runner = pipeline.get_runner("official", "cpu")
+        assert runner.cfg == loaded.config
+        for k, v in runner.dit.state_dict().items():
+            assert torch.equal(v, loaded.dit.state_dict()[k]), k
