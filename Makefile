@@ -12,7 +12,7 @@ DEMO_OUT ?= out/demo
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[service,dev]'
+	$(BIN)/pip install --quiet -e '.[service,dev,wan]'
 	touch $(STAMP)
 
 $(VALIDATOR): tools/gltf-validator/package-lock.json
