@@ -186,6 +186,24 @@ paths:
                   default: true
                   description: Render the preview MP4.
                   type: boolean
+                refine:
+                  default: fast
+                  description: Test-time silhouette refinement of the model's output
+                    (docs/refine.md).
+                  enum:
+                  - 'off'
+                  - fast
+                  - full
+                  type: string
+                refine_start:
+                  default: auto
+                  description: Refine from the model's output, the static mesh, or
+                    whichever fits the video better.
+                  enum:
+                  - auto
+                  - model
+                  - static
+                  type: string
               additionalProperties: false
   /jobs/{job_id}:
     get:
@@ -708,6 +726,25 @@ components:
           title: Preview
           description: Render the preview MP4.
           default: true
+        refine:
+          type: string
+          enum:
+          - 'off'
+          - fast
+          - full
+          title: Refine
+          description: Test-time silhouette refinement of the model's output (docs/refine.md).
+          default: fast
+        refine_start:
+          type: string
+          enum:
+          - auto
+          - model
+          - static
+          title: Refine Start
+          description: Refine from the model's output, the static mesh, or whichever
+            fits the video better.
+          default: auto
       additionalProperties: false
       type: object
       title: AnimateParams

@@ -68,6 +68,10 @@ def animate(
     device: Annotated[str, typer.Option(help="cpu, cuda or auto.")] = "cpu",
     quantize: Annotated[str, typer.Option(help="Morph targets as float32 or int16.")] = "float32",
     preview: Annotated[bool, typer.Option(help="Write the preview MP4.")] = True,
+    refine: Annotated[str | None, typer.Option(help="Silhouette refinement: off, fast or full (default fast).")] = None,
+    refine_start: Annotated[
+        str | None, typer.Option(help="Refine from: auto, model or static (default: auto).")
+    ] = None,
     weights: Annotated[Path | None, typer.Option(help="Model weights (default: the bundled small model).")] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
@@ -89,6 +93,8 @@ def animate(
         device=device,
         quantize=quantize,
         preview=preview,
+        refine=refine,
+        refine_start=refine_start,
     )
     _existing_file(mesh)
     _existing_file(video)
@@ -102,6 +108,11 @@ def animate(
     total = sum(v for k, v in rep["timings_s"].items() if "." not in k)
     typer.echo(f"animated {rep['input']['mesh']['vertices']:,} vertices over {rep['output']['frames']} frames")
     typer.echo(f"  mean silhouette IoU {rep['silhouette_iou']['mean']:.3f}, {total:.2f} s")
+    if rep.get("refine"):
+        r = rep["refine"]
+        verdict = "kept" if r["used"] else "not kept (no better than the model)"
+        typer.echo(f"  refinement ({r['mode']}, from {r['start']}): IoU {r['silhouette_iou_before']['mean']:.3f} -> "
+                   f"{r['silhouette_iou_after']['mean']:.3f} in {r['seconds']:.1f} s, {verdict}")
     for w in rep["warnings"]:
         typer.echo(f"  warning: {w}")
     typer.echo(f"wrote {result.paths.animation}")
@@ -116,69 +127,104 @@ def evaluate(
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     steps: Annotated[int | None, typer.Option(help="Sampler grid points.")] = None,
     weights: Annotated[Path | None, typer.Option(help="Model weights (default: bundled).")] = None,
+    refine: Annotated[str, typer.Option(help="Refinement mode of the refined columns: fast, full or off.")] = "fast",
 ) -> None:
-    """Run the pipeline on every clip and write a markdown table, per-clip PNG strips and a JSON summary."""
+    """Run the pipeline on every clip and write a markdown table, per-clip PNG strips and a JSON summary.
+
+    Columns: the model alone, the model then refinement, and refinement starting from the static mesh
+    (``--refine off`` leaves out the two refined runs).
+    """
     import numpy as np
     import torch
 
     from model.train.metrics import eucd_per_frame
     from worker.pipeline import OutputPaths, get_runner
     from worker.pipeline import animate as run
+    from worker.refine import edge_distortion
 
     clips = sorted(p for p in clips_dir.iterdir() if (p / "mesh.glb").is_file() and (p / "gt.npz").is_file())
     if not clips:
         raise InvalidParameters("no_clips", f"no clip folders (mesh.glb + video.mp4 + gt.npz) under {clips_dir}")
     runner = get_runner("small", "cpu", weights)
-    params = _params(seed=seed, steps=steps)
+    variants = {"": _params(seed=seed, steps=steps, refine="off")}
+    if refine != "off":
+        variants["mr_"] = _params(seed=seed, steps=steps, refine=refine, refine_start="model", preview=False)
+        variants["sr_"] = _params(seed=seed, steps=steps, refine=refine, refine_start="static", preview=False)
     rows = []
     for clip in clips:
         gt = np.load(clip / "gt.npz")
-        res = run(clip / "mesh.glb", clip / "video.mp4", params, OutputPaths.in_dir(out / clip.name), runner=runner)
-        T = min(len(res.frames), gt["seq"].shape[0])
         rest = gt["rest"].astype(np.float64)
-        seq = gt["seq"][:T].astype(np.float64)
-        def per_frame(pred: np.ndarray, seq: np.ndarray = seq, rest: np.ndarray = rest) -> np.ndarray:
-            t = [torch.as_tensor(np.asarray(x, dtype=np.float64))[None] for x in (pred, seq, rest)]
-            return eucd_per_frame(*t)[0].numpy()
+        row: dict[str, Any] = {"clip": clip.name}
+        for prefix, params in variants.items():
+            res = run(clip / "mesh.glb", clip / "video.mp4", params, OutputPaths.in_dir(out / clip.name / (
+                prefix.rstrip("_") or "model")), runner=runner)
+            T = min(len(res.frames), gt["seq"].shape[0])
+            seq = gt["seq"][:T].astype(np.float64)
 
-        e = per_frame(res.frames[:T])
-        e_static = per_frame(np.repeat(rest[None], T, axis=0))
-        e_nj = per_frame(res.frames_no_jump[:T])
-        row = {
-            "clip": clip.name,
-            "eucd": float(e.mean()),
-            "eucd_frame1": float(e[0]),
-            "iou": res.report["silhouette_iou"]["mean"],
-            "static_eucd": float(e_static.mean()),
-            "static_eucd_frame1": float(e_static[0]),
-            "no_rect_eucd": float(e_nj.mean()),
-            "no_rect_eucd_frame1": float(e_nj[0]),
-            "seconds": sum(v for k, v in res.report["timings_s"].items() if "." not in k),
-        }
+            def per_frame(pred: np.ndarray, seq: np.ndarray = seq, rest: np.ndarray = rest) -> np.ndarray:
+                t = [torch.as_tensor(np.asarray(x, dtype=np.float64))[None] for x in (pred, seq, rest)]
+                return eucd_per_frame(*t)[0].numpy()
+
+            e = per_frame(res.frames[:T])
+            row |= {
+                f"{prefix}eucd": float(e.mean()),
+                f"{prefix}eucd_frame1": float(e[0]),
+                f"{prefix}iou": res.report["silhouette_iou"]["mean"],
+                f"{prefix}edge": edge_distortion(res.frames[:T], rest, gt["faces"]),
+                f"{prefix}seconds": sum(v for k, v in res.report["timings_s"].items() if "." not in k),
+            }
+            if prefix:
+                rep = res.report["refine"]
+                row |= {f"{prefix}refine_seconds": res.report["timings_s"]["refine"], f"{prefix}used": rep["used"]}
+            else:
+                e_static = per_frame(np.repeat(rest[None], T, axis=0))
+                e_nj = per_frame(res.frames_no_jump[:T])
+                row |= {
+                    "static_eucd": float(e_static.mean()),
+                    "static_eucd_frame1": float(e_static[0]),
+                    "no_rect_eucd": float(e_nj.mean()),
+                    "no_rect_eucd_frame1": float(e_nj[0]),
+                }
+                _strip(out / f"{clip.name}.png", res, gt)
         rows.append(row)
-        _strip(out / f"{clip.name}.png", res, gt)
-        typer.echo(f"{clip.name}: EucD {row['eucd']:.4f} (static {row['static_eucd']:.4f}), IoU {row['iou']:.3f}")
-    _write_table(out, rows)
+        line = f"{clip.name}: EucD model {row['eucd']:.4f}"
+        if refine != "off":
+            line += f", model+refine {row['mr_eucd']:.4f}, static+refine {row['sr_eucd']:.4f}"
+        line += f" (static {row['static_eucd']:.4f}); IoU model {row['iou']:.3f}"
+        if refine != "off":
+            line += f", model+refine {row['mr_iou']:.3f}, static+refine {row['sr_iou']:.3f}"
+        typer.echo(line)
+    _write_table(out, rows, refined=refine != "off")
     typer.echo(f"wrote {out / 'eval.md'} and {out / 'eval.json'}")
 
 
-def _write_table(out: Path, rows: list[dict[str, Any]]) -> None:
+def _write_table(out: Path, rows: list[dict[str, Any]], refined: bool = False) -> None:
     import numpy as np
 
-    keys = ["eucd", "eucd_frame1", "iou", "static_eucd", "static_eucd_frame1", "no_rect_eucd", "no_rect_eucd_frame1"]
+    heads = {"eucd": "EucD", "eucd_frame1": "EucD frame 1", "iou": "silhouette IoU", "static_eucd": "static EucD",
+             "static_eucd_frame1": "static frame 1", "no_rect_eucd": "no-rect. EucD",
+             "no_rect_eucd_frame1": "no-rect. frame 1", "edge": "edge distortion"}
+    if refined:
+        for p, name in (("mr_", "model+refine"), ("sr_", "static+refine")):
+            heads |= {f"{p}eucd": f"{name} EucD", f"{p}eucd_frame1": f"{name} frame 1", f"{p}iou": f"{name} IoU",
+                      f"{p}edge": f"{name} edge dist.", f"{p}refine_seconds": f"{name} refine s"}
+    keys = list(heads)
     mean = {k: float(np.mean([r[k] for r in rows])) for k in keys}
-    lines = [
-        "| clip | EucD | EucD frame 1 | silhouette IoU | static EucD | static frame 1 | no-rect. EucD "
-        "| no-rect. frame 1 |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
-    ]
+    lines = ["| clip | " + " | ".join(heads[k] for k in keys) + " |", "|" + " --- |" * (len(keys) + 1)]
     for r in [*rows, {"clip": "**mean**", **mean}]:
         lines.append(f"| {r['clip']} | " + " | ".join(f"{r[k]:.4f}" for k in keys) + " |")
     ratio = mean["eucd"] / mean["static_eucd"] if mean["static_eucd"] else float("nan")
-    lines += ["", f"Mean EucD / static baseline: {ratio:.3f}."]
+    lines += ["", f"Mean EucD / static baseline: model {ratio:.3f}"]
+    ratios = {"model": ratio}
+    if refined:
+        for p, name in (("mr_", "model+refine"), ("sr_", "static+refine")):
+            ratios[name] = mean[f"{p}eucd"] / mean["static_eucd"] if mean["static_eucd"] else float("nan")
+            lines[-1] += f", {name} {ratios[name]:.3f}"
+    lines[-1] += "."
     out.mkdir(parents=True, exist_ok=True)
     (out / "eval.md").write_text("\n".join(lines) + "\n")
-    (out / "eval.json").write_text(json.dumps({"clips": rows, "mean": mean, "ratio_to_static": ratio}, indent=2))
+    (out / "eval.json").write_text(json.dumps({"clips": rows, "mean": mean, "ratio_to_static": ratio,
+                                               "ratios_to_static": ratios}, indent=2))
 
 
 def _strip(path: Path, res: Any, gt: Any) -> None:

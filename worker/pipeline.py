@@ -30,7 +30,8 @@ STAGES: dict[str, float] = {
     "decode_video": 0.05,
     "segment": 0.10,
     "frame": 0.02,
-    "model": 0.55,
+    "model": 0.45,
+    "refine": 0.10,
     "export": 0.06,
     "preview": 0.15,
     "report": 0.05,
@@ -220,6 +221,24 @@ def animate(
         del welded, welded_nj
         times = clip.times[keep]
 
+    with clock.stage("refine") as refine_progress:
+        refine_report = None
+        if params.refine != "off":
+            from worker.refine import refine_for_job
+
+            rf = refine_for_job(
+                proxy.vertices if proxy is not None else cond,
+                view_faces, seq_view, framed.masks[keep],
+                lambda seq: _silhouette_iou(seq, view_faces, framed.masks[keep], S),
+                params.refine, params.refine_start, seed=params.seed, progress=refine_progress,
+            )
+            refine_report = rf.report
+            if rf.frames is not None:
+                seq_view = rf.frames
+                welded = proxy.transfer(rf.frames, cond) if proxy is not None else rf.frames
+                frames = mesh.unweld((welded - centre) @ rot + centre)
+                del welded
+
     with clock.stage("export"):
         stats = export_animated_glb(mesh, frames, times, paths.animation, quantize=params.quantize)
 
@@ -257,6 +276,7 @@ def animate(
                 "bytes_per_vertex_frame": stats.bytes_per_vertex_frame,
             },
             "silhouette_iou": {"per_frame": [round(float(x), 4) for x in iou], "mean": float(np.mean(iou))},
+            "refine": refine_report,
             "timings_s": {},
             "warnings": warnings,
             "environment": {"python": platform.python_version(), "machine": platform.machine()},

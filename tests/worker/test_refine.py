@@ -1,0 +1,149 @@
+"""Test-time silhouette refinement (worker/refine.py): it must pull a mesh onto silhouettes it was not given.
+
+The scenes are small synthetic ones whose ground truth is known: an elongated box that slides and turns
+in the image plane, rendered with the training-data recipe (DESIGN.md §3 camera and framing).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from model.silhouette import render_framed_silhouettes, silhouette_iou
+from model.train.metrics import eucd_per_frame
+from tests.conftest import ROOT
+from tests.gltf_cases import GOOD_CASES
+from worker.params import AnimateParams
+from worker.pipeline import STAGES, animate
+from worker.refine import (
+    _blend_weights,
+    _rodrigues,
+    edge_distortion,
+    mesh_edges,
+    refine_for_job,
+    refine_sequence,
+    settings,
+)
+from worker.runner import ModelRunner
+
+S = 128
+T = 16
+QUICK = settings("fast", nodes=24, samples=600, edge_subset=600, iters_global=30, iters=90, max_seconds=None)
+
+
+def _bar() -> tuple[np.ndarray, np.ndarray]:
+    m = trimesh.creation.box(extents=(1.0, 0.3, 0.3))
+    m = m.subdivide().subdivide()
+    return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64)
+
+
+def _rot_z(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    return np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+
+
+@pytest.fixture(scope="module")
+def scene() -> dict:
+    torch.set_num_threads(1)
+    v, f = _bar()
+    phase = np.linspace(0.0, 1.0, T)
+    seq = np.stack([v @ _rot_z(35.0 * np.sin(2 * np.pi * p)).T + [0.6 * p, 0.15 * np.sin(2 * np.pi * p), 0.0]
+                    for p in phase])
+    masks = render_framed_silhouettes(seq, f, S).masks
+    return {"cond": v, "faces": f, "seq": seq, "masks": masks}
+
+
+def _iou(seq: np.ndarray, faces: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    return silhouette_iou(render_framed_silhouettes(seq, faces, S).masks, masks)
+
+
+def _eucd(pred: np.ndarray, gt: np.ndarray, cond: np.ndarray) -> float:
+    t = [torch.as_tensor(x)[None] for x in (pred, gt, cond)]
+    return float(eucd_per_frame(*t)[0].mean())
+
+
+def test_refinement_from_the_static_mesh_follows_the_silhouettes(scene) -> None:
+    cond, faces, seq, masks = scene["cond"], scene["faces"], scene["seq"], scene["masks"]
+    static = np.repeat(cond[None], T, axis=0)
+    res = refine_sequence(cond, faces, static, masks, QUICK, seed=0)
+    assert res.frames.shape == static.shape and np.all(np.isfinite(res.frames))
+    before, after = _iou(static, faces, masks).mean(), _iou(res.frames, faces, masks).mean()
+    assert before < 0.75 and after > 0.9, (before, after)
+    # The motion it finds is the true one: EucD falls to well under half the static baseline's.
+    assert _eucd(res.frames, seq, cond) < 0.5 * _eucd(static, seq, cond)
+    # Locally rigid: edge lengths barely change (the truth is rigid).
+    assert edge_distortion(res.frames, cond, faces) < 0.03
+    # Its internal IoU (own camera and framing) agrees with the job's metric.
+    assert abs(res.iou_end.mean() - after) < 0.05
+
+
+def test_refinement_is_deterministic(scene) -> None:
+    cond, faces, masks = scene["cond"], scene["faces"], scene["masks"]
+    static = np.repeat(cond[None], T, axis=0)
+    cfg = settings("fast", nodes=16, samples=300, edge_subset=300, iters_global=5, iters=10, max_seconds=None)
+    a = refine_sequence(cond, faces, static, masks, cfg, seed=3)
+    b = refine_sequence(cond, faces, static, masks, cfg, seed=3)
+    np.testing.assert_array_equal(a.frames, b.frames)
+
+
+def test_job_step_keeps_the_better_start_and_falls_back(scene) -> None:
+    cond, faces, seq, masks = scene["cond"], scene["faces"], scene["seq"], scene["masks"]
+    static = np.repeat(cond[None], T, axis=0)
+    shaky = seq + np.random.default_rng(0).normal(0.0, 0.05, seq.shape)  # a "model" close to the truth
+
+    def iou_fn(x: np.ndarray) -> np.ndarray:
+        return _iou(x, faces, masks)
+
+    job = refine_for_job(cond, faces, shaky, masks, iou_fn, QUICK, "auto")
+    r = job.report
+    assert r["start"] == "model" and r["start_iou"]["static"] < r["start_iou"]["model"]
+    assert len(r["silhouette_iou_before"]["per_frame"]) == T == len(r["silhouette_iou_after"]["per_frame"])
+    assert r["used"] and job.frames is not None
+    assert r["silhouette_iou_after"]["mean"] >= r["silhouette_iou_before"]["mean"]
+    # Pulled towards other silhouettes (the bar standing still), the result fits the job's video worse
+    # than the model's output did: the step keeps the model's output.
+    wrong = render_framed_silhouettes(static, faces, S).masks
+    job = refine_for_job(cond, faces, shaky, wrong, iou_fn, QUICK, "model")
+    assert not job.report["used"] and job.frames is None
+    assert job.report["silhouette_iou_after"]["mean"] < job.report["silhouette_iou_before"]["mean"]
+
+
+def test_building_blocks() -> None:
+    # Rotations: orthonormal, identity at zero, the right angle.
+    w = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, np.pi / 2], [0.3, -0.2, 0.5]])
+    R = _rodrigues(w)
+    torch.testing.assert_close(R @ R.transpose(-1, -2), torch.eye(3).expand(3, 3, 3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(R[0], torch.eye(3), atol=1e-6, rtol=0)
+    torch.testing.assert_close(R[1] @ torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 1.0, 0.0]), atol=1e-6, rtol=0)
+    # Blend weights: rows sum to one, only the k nearest nodes count, nearer nodes weigh more.
+    d = np.array([[0.0, 1.0, 2.0, 3.0], [1.0, 0.0, 1.0, 2.0], [3.0, 2.0, 1.0, 0.0]])  # 3 nodes, 4 vertices
+    W = _blend_weights(d, 2)
+    np.testing.assert_allclose(W.sum(axis=1), 1.0)
+    assert (np.count_nonzero(W, axis=1) <= 2).all() and W[0, 0] > W[0, 1]
+    # Edges of one triangle pair; distortion of a uniformly scaled copy.
+    faces = np.array([[0, 1, 2], [2, 1, 3]])
+    assert mesh_edges(faces).tolist() == [[0, 1], [0, 2], [1, 2], [1, 3], [2, 3]]
+    v = np.random.default_rng(1).normal(size=(4, 3))
+    assert edge_distortion(np.stack([v, 1.1 * v]), v, faces) == pytest.approx(0.05)
+
+
+def test_pipeline_reports_the_refinement(tmp_path) -> None:
+    runner = ModelRunner.untrained("small", seed=0)
+    src = tmp_path / "nodes.glb"
+    src.write_bytes(GOOD_CASES["nodes_with_transforms.glb"]())
+    video = ROOT / "tests" / "data" / "video" / "square_24fps.mp4"
+    seen: list[str] = []
+    res = animate(src, video, AnimateParams(steps=2, preview=False, refine="fast"), tmp_path / "r.glb",
+                  runner=runner, progress=lambda s, f: seen.append(s))
+    r = res.report["refine"]
+    n = res.report["output"]["frames"]
+    assert r["mode"] == "fast" and r["start"] in ("model", "static")
+    assert len(r["silhouette_iou_before"]["per_frame"]) == n == len(r["silhouette_iou_after"]["per_frame"])
+    kept = r["silhouette_iou_after"]["mean"] if r["used"] else r["silhouette_iou_before"]["mean"]
+    assert res.report["silhouette_iou"]["mean"] == pytest.approx(kept, abs=1e-9)
+    assert res.report["silhouette_iou"]["mean"] >= r["silhouette_iou_before"]["mean"] - 1e-9
+    assert "refine" in res.report["timings_s"] and "refine" in seen and list(dict.fromkeys(seen)) == list(STAGES)
+    off = animate(src, video, AnimateParams(steps=2, preview=False, refine="off"), tmp_path / "o.glb", runner=runner)
+    assert off.report["refine"] is None

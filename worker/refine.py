@@ -1,0 +1,496 @@
+"""Test-time silhouette refinement (issue 9): pull an animated sequence onto the video's framed silhouettes.
+
+The deformation is low-dimensional: per-frame rotations and translations of ``K`` control nodes chosen
+by farthest point sampling on the condition mesh, blended to the vertices with smooth weights over
+geodesic (mesh-graph) distance (embedded deformation), a per-frame rigid motion of the whole subject,
+and one global image similarity (scale, translation) between the camera of DESIGN.md §3 and the video's
+framing, first estimated in closed form from the per-frame bounding boxes.
+
+Losses (no mesh rasteriser in the gradient path):
+
+- *outside*: surface samples projected into the framed image look up the distance transform of the
+  mask's background (bilinear): samples outside the mask are pulled in;
+- *coverage*: every mask pixel the current mesh does not cover (the numba rasteriser says which, with
+  no gradient) pulls its nearest projected sample towards it: the mask is filled;
+- *rigidity*: edge lengths against the condition mesh and as-rigid-as-possible node transforms;
+- *smoothness*: acceleration of the node trajectories;
+- *depth*: node depth (along the camera axis, which silhouettes do not see) stays near the start.
+
+Everything runs on CPU in float32 with torch autograd; geometry is normalised by the condition mesh's
+scale (largest absolute centred coordinate) so the weights do not depend on the asset's units.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import torch
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+from model.camera import fit_camera
+from model.silhouette import FOREGROUND_THRESHOLD, FRAME_MARGIN, _render_sequence
+
+__all__ = ["MODES", "RefineResult", "RefineSettings", "edge_distortion", "mesh_edges", "refine_sequence"]
+
+
+@dataclass(frozen=True)
+class RefineSettings:
+    """Sizes, iteration counts and loss weights of one refinement mode."""
+
+    nodes: int = 96  # control nodes (FPS on the condition mesh)
+    blend: int = 6  # nodes blended into each vertex
+    node_neighbours: int = 8  # ARAP neighbours of each node
+    samples: int = 1000  # surface samples projected for the silhouette terms
+    iters_global: int = 40  # first stage: similarity + per-frame rigid motion only
+    iters: int = 160  # second stage: everything
+    lr_rot: float = 0.03  # rad per step (Adam)
+    lr_trans: float = 0.01  # normalised units per step
+    lr_global_rot: float = 0.05  # the per-frame rigid motion of the whole subject
+    lr_global_trans: float = 0.04
+    w_out: float = 1.0
+    w_cov: float = 1.0
+    w_edge: float = 30.0
+    w_arap: float = 10.0
+    w_acc: float = 5.0
+    w_depth: float = 0.5
+    cover_tol_px: float = 0.75  # uncovered pixels closer than this to a sample cost nothing
+    cover_every: int = 4  # iterations between coverage renders (nearest-sample assignments are kept)
+    edge_subset: int = 400  # random mesh edges in the edge-length term
+    max_seconds: float | None = None  # safety net only: stop early past this wall time
+
+
+MODES: dict[str, RefineSettings] = {
+    "fast": RefineSettings(nodes=64, samples=1000, iters_global=30, iters=150),
+    "full": RefineSettings(nodes=128, samples=2500, edge_subset=1000, iters_global=50, iters=500),
+}
+
+
+@dataclass
+class RefineResult:
+    """A refined sequence and what the refinement saw."""
+
+    frames: np.ndarray = field(repr=False)  # (T, N, 3) in the input's units and frame
+    iou_start: np.ndarray = field(repr=False)  # (T,) IoU of the start at the mask resolution (internal camera)
+    iou_end: np.ndarray = field(repr=False)  # (T,) same for the result
+    iterations: int = 0
+    seconds: float = 0.0
+    losses: dict[str, float] = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------------ geometry helpers
+def mesh_edges(faces: np.ndarray) -> np.ndarray:
+    """Unique undirected edges (E, 2) int64 of triangles ``faces`` (F, 3)."""
+    f = np.asarray(faces, dtype=np.int64)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = np.sort(e, axis=1)
+    e = e[e[:, 0] != e[:, 1]]
+    return np.unique(e, axis=0)
+
+
+def edge_distortion(seq: np.ndarray, cond: np.ndarray, faces: np.ndarray) -> float:
+    """Mean relative edge-length change |l_t − l_0| / l_0 of ``seq`` (T, N, 3) against ``cond`` (N, 3)."""
+    e = mesh_edges(faces)
+    l0 = np.linalg.norm(cond[e[:, 0]] - cond[e[:, 1]], axis=-1)
+    ok = l0 > 1e-12 * max(float(l0.max(initial=0.0)), 1e-30)
+    if not ok.any():
+        return 0.0
+    e, l0 = e[ok], l0[ok]
+    lt = np.linalg.norm(seq[:, e[:, 0]] - seq[:, e[:, 1]], axis=-1)  # (T, E)
+    return float(np.mean(np.abs(lt - l0) / l0))
+
+
+def _control_nodes(cond: np.ndarray, k: int) -> np.ndarray:
+    """FPS indices (k,) on the vertex positions (start at vertex 0, as model/fps.py)."""
+    from model.fps import farthest_point_sampling
+
+    pts = torch.as_tensor(cond, dtype=torch.float32)[None]
+    return farthest_point_sampling(pts, None, k)[0].numpy()
+
+
+def _geodesic(cond: np.ndarray, edges: np.ndarray, sources: np.ndarray) -> np.ndarray:
+    """Graph distances (K, N) along mesh edges from ``sources``; across components: Euclidean × 4."""
+    n = cond.shape[0]
+    w = np.linalg.norm(cond[edges[:, 0]] - cond[edges[:, 1]], axis=-1) + 1e-12
+    g = coo_matrix((w, (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
+    d = dijkstra(g, directed=False, indices=sources)
+    eu = np.linalg.norm(cond[sources][:, None] - cond[None], axis=-1)
+    return np.where(np.isfinite(d), d, 4.0 * eu + (np.nanmax(np.where(np.isfinite(d), d, np.nan)) or 0.0))
+
+
+def _blend_weights(dist: np.ndarray, k: int) -> np.ndarray:
+    """Dense (N, K) embedded-deformation weights from node distances ``dist`` (K, N): the k nearest nodes,
+    w = (1 − d / d_{k+1})², normalised."""
+    K, n = dist.shape
+    k = min(k, K)
+    order = np.argsort(dist, axis=0)  # (K, N)
+    near = order[:k]  # (k, N)
+    d = np.take_along_axis(dist, near, axis=0)
+    dmax = np.take_along_axis(dist, order[k:k + 1], axis=0) if k < K else d[-1:] * 1.5 + 1e-9
+    w = np.clip(1.0 - d / np.maximum(dmax, 1e-12), 0.0, None) ** 2
+    w[0] = np.maximum(w[0], 1e-6)  # the nearest node always counts
+    w /= w.sum(axis=0, keepdims=True)
+    W = np.zeros((n, K), dtype=np.float64)
+    np.put_along_axis(W.T, near, w, axis=0)
+    return W
+
+
+def _surface_samples(cond: np.ndarray, faces: np.ndarray, m: int, rng: np.random.Generator) -> tuple:
+    """``m`` area-weighted samples: (faces index (m, 3), barycentric weights (m, 3))."""
+    tri = cond[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=-1)
+    p = area / area.sum() if area.sum() > 0 else np.full(len(faces), 1.0 / len(faces))
+    fi = rng.choice(len(faces), size=m, p=p)
+    r1, r2 = rng.random(m), rng.random(m)
+    s = np.sqrt(r1)
+    bary = np.stack([1.0 - s, s * (1.0 - r2), s * r2], axis=1)
+    return faces[fi], bary
+
+
+def _rodrigues(w: torch.Tensor) -> torch.Tensor:
+    """Axis-angle (..., 3) -> rotation matrices (..., 3, 3); smooth at 0."""
+    theta = torch.sqrt((w * w).sum(-1, keepdim=True) + 1e-12)
+    k = w / theta
+    kx, ky, kz = k.unbind(-1)
+    z = torch.zeros_like(kx)
+    K = torch.stack([z, -kz, ky, kz, z, -kx, -ky, kx, z], dim=-1).reshape(*w.shape[:-1], 3, 3)
+    s = torch.sin(theta)[..., None]
+    c = torch.cos(theta)[..., None]
+    eye = torch.eye(3, dtype=w.dtype).expand_as(K)
+    # cos θ I + sin θ [k]x + (1 − cos θ) k kᵀ, written without tiny batched matmuls (slow on CPU)
+    return c * eye + s * K + (1.0 - c) * (k[..., :, None] * k[..., None, :])
+
+
+# ------------------------------------------------------------------------------------ image helpers
+def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    inter = (a & b).sum(axis=(1, 2))
+    union = (a | b).sum(axis=(1, 2))
+    return np.where(union > 0, inter / np.maximum(union, 1), 1.0)
+
+
+# ------------------------------------------------------------------------------------ the refinement
+class _Problem:
+    """The fixed data of one refinement (normalised units): nodes, weights, optimisation points, camera, masks.
+
+    The optimisation evaluates the deformation only at P points: ``samples`` area-weighted surface samples
+    (for the silhouette terms) followed by the endpoints of ``edge_subset`` mesh edges (for the edge term);
+    the full vertex set is deformed without gradient for the coverage render and the result.
+    """
+
+    def __init__(self, cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: np.ndarray,
+                 cfg: RefineSettings, seed: int) -> None:
+        self.centre = cond.mean(axis=0)
+        self.scale = float(np.abs(cond - self.centre).max()) or 1.0
+        c = (cond - self.centre) / self.scale
+        x0 = (init - self.centre) / self.scale  # (T, N, 3)
+        self.T, self.N = x0.shape[:2]
+        self.faces = np.ascontiguousarray(faces, dtype=np.int64)
+        self.S = masks.shape[-1]
+        self.fg = masks > FOREGROUND_THRESHOLD  # (T, S, S)
+        self.fg_count = np.maximum(self.fg.sum(axis=(1, 2)), 1)
+        edges = mesh_edges(self.faces)
+        K = max(1, min(cfg.nodes, self.N))
+        self.node_idx = _control_nodes(c, K)
+        dist = _geodesic(c, edges, self.node_idx) if len(edges) else np.linalg.norm(
+            c[self.node_idx][:, None] - c[None], axis=-1)
+        W = _blend_weights(dist, cfg.blend)  # (N, K)
+        self.W = torch.as_tensor(W, dtype=torch.float32)
+        kk = min(cfg.node_neighbours, K - 1)
+        self.nbr = np.argsort(dist[:, self.node_idx], axis=1)[:, 1:kk + 1] if kk > 0 else np.zeros((K, 0), np.int64)
+        rng = np.random.default_rng(seed)
+        # Optimisation points: surface samples, then the endpoints of a random edge subset.
+        sf, bary = _surface_samples(c, self.faces, cfg.samples, rng)
+        self.M = len(sf)
+        sub = edges[rng.choice(len(edges), size=min(cfg.edge_subset, len(edges)), replace=False)] if len(
+            edges) else np.zeros((0, 2), np.int64)
+        verts, inv = np.unique(sub.reshape(-1), return_inverse=True)
+        self.e_local = torch.as_tensor(inv.reshape(-1, 2) + self.M)
+        Wp = np.concatenate([np.einsum("mb,mbk->mk", bary, W[sf]), W[verts]])  # (P, K)
+        xp = np.concatenate([np.einsum("mb,tmbc->tmc", bary, x0[:, sf]), x0[:, verts]], axis=1)  # (T, P, 3)
+        self.Wp = torch.as_tensor(Wp, dtype=torch.float32)
+        self.xp0 = torch.as_tensor(xp, dtype=torch.float32)
+        l0 = np.linalg.norm(c[sub[:, 0]] - c[sub[:, 1]], axis=-1)
+        self.l0 = torch.as_tensor(l0, dtype=torch.float32)
+        self.l_mean = float(l0.mean()) if l0.size else 1.0
+        spacing = np.linalg.norm(c[self.node_idx][:, None] - c[self.node_idx][self.nbr], axis=-1)
+        self.node_spacing = float(spacing.mean()) if spacing.size else 1.0
+        self.x0 = torch.as_tensor(x0, dtype=torch.float32)
+        self.g0 = self.x0[:, torch.as_tensor(self.node_idx)]  # (T, K, 3) node positions of the start
+        self.c0 = self.x0.mean(dim=1)  # (T, 3) centroid of each start frame
+        self.refit(x0)
+        # Distance to the mask (0 inside), sampled bilinearly at pixel centres.
+        dt = np.stack([ndimage.distance_transform_edt(~m) for m in self.fg]).astype(np.float32)
+        dt = np.maximum(dt - 0.5, 0.0)
+        dt[~self.fg.any(axis=(1, 2))] = 0.0  # an empty frame says nothing
+        self.dt = torch.as_tensor(dt)[:, None]  # (T, 1, S, S)
+
+    def refit(self, x: np.ndarray) -> None:
+        """The video's camera and framing for the sequence ``x`` (T, N, 3), as DESIGN.md §3 makes them.
+
+        The camera is :func:`~model.camera.fit_camera` of ``x``; the framing is the similarity that maps
+        the square box around the union bounding box of the projections (side × FRAME_MARGIN) onto the
+        S × S frame: closed form from the boxes, the rule that framed the video's masks.
+        """
+        cam = fit_camera(x, size=(self.S, self.S))
+        self.R, self.pos = cam.rotation(), np.asarray(cam.position)
+        self.f, self.cxy, self.near = cam.focal[0], np.asarray(cam.principal_point), cam.near
+        uv = self._camera_pixels(x).reshape(-1, 2)
+        lo, hi = uv.min(axis=0), uv.max(axis=0)
+        side = max(float((hi - lo).max()) * FRAME_MARGIN, 1e-9)
+        self.a = self.S / side
+        self.b = -self.a * (0.5 * (lo + hi) - 0.5 * side)
+
+    def _camera_pixels(self, x: np.ndarray) -> np.ndarray:
+        pc = (x - self.pos) @ self.R.T
+        d = np.maximum(-pc[..., 2], self.near)
+        return np.stack([self.cxy[0] + self.f * pc[..., 0] / d, self.cxy[1] - self.f * pc[..., 1] / d], -1)
+
+    def project(self, x: torch.Tensor) -> torch.Tensor:
+        """World (normalised) points (..., 3) -> framed pixel coordinates (..., 2)."""
+        R = torch.as_tensor(self.R, dtype=x.dtype)
+        pc = (x - torch.as_tensor(self.pos, dtype=x.dtype)) @ R.T
+        d = (-pc[..., 2]).clamp_min(self.near)
+        u = self.a * (self.cxy[0] + self.f * pc[..., 0] / d) + self.b[0]
+        v = self.a * (self.cxy[1] - self.f * pc[..., 1] / d) + self.b[1]
+        return torch.stack([u, v], -1)
+
+    def render(self, x: np.ndarray) -> np.ndarray:
+        """Binary silhouettes (T, S, S) of (normalised) vertices ``x`` (T, N, 3) in framed pixels."""
+        out = np.empty((x.shape[0], self.S, self.S), dtype=np.float32)
+        a, b = self.a, self.b
+        _render_sequence(out, np.ascontiguousarray(x, dtype=np.float64), self.faces,
+                         np.ascontiguousarray(self.R, dtype=np.float64), self.pos.astype(np.float64),
+                         a * self.f, a * self.f, a * self.cxy[0] + b[0], a * self.cxy[1] + b[1], self.near)
+        return out > 0.5
+
+
+class _Params(torch.nn.Module):
+    def __init__(self, T: int, K: int) -> None:
+        super().__init__()
+        self.rot = torch.nn.Parameter(torch.zeros(T, K, 3))  # node rotations (axis-angle)
+        self.trans = torch.nn.Parameter(torch.zeros(T, K, 3))  # node translations
+        # Rigid motion of the whole subject: one rotation for the clip, then per frame a roll about the
+        # camera axis and a shift across it (silhouettes do not see depth, so there is no per-frame z shift).
+        self.g_rot = torch.nn.Parameter(torch.zeros(3))
+        self.g_roll = torch.nn.Parameter(torch.zeros(T))
+        self.g_shift = torch.nn.Parameter(torch.zeros(T, 2))
+
+
+def _node_transforms(pb: _Problem, p: _Params) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """-> node rotations (T, K, 3, 3), offsets c (T, K, 3) with v' = Σ w (R v + c), global R (T, 3, 3), nodes'."""
+    Rn = _rodrigues(p.rot)
+    cn = pb.g0 + p.trans - (Rn * pb.g0[:, :, None, :]).sum(-1)
+    T = p.g_roll.shape[0]
+    roll = torch.stack([torch.zeros(T), torch.zeros(T), p.g_roll], dim=-1)
+    Rg = _rodrigues(roll) @ _rodrigues(p.g_rot)[None]  # (T, 3, 3)
+    nodes = _global(pb.g0 + p.trans, pb, Rg, p)
+    return Rn, cn, Rg, nodes
+
+
+def _global(x: torch.Tensor, pb: _Problem, Rg: torch.Tensor, p: _Params) -> torch.Tensor:
+    ctr = pb.c0[:, None]
+    shift = torch.cat([p.g_shift, torch.zeros_like(p.g_shift[:, :1])], dim=-1)  # (T, 3)
+    return torch.bmm(x - ctr, Rg.transpose(1, 2)) + ctr + shift[:, None]
+
+
+def _apply(W: torch.Tensor, x0: torch.Tensor, Rn: torch.Tensor, cn: torch.Tensor) -> torch.Tensor:
+    """Embedded deformation of points ``x0`` (T, P, 3) with weights ``W`` (P, K) -> (T, P, 3)."""
+    T, K = Rn.shape[:2]
+    M = (W @ Rn.permute(1, 0, 2, 3).reshape(K, -1)).reshape(-1, T, 3, 3).permute(1, 0, 2, 3)  # (T, P, 3, 3)
+    C = (W @ cn.permute(1, 0, 2).reshape(K, -1)).reshape(-1, T, 3).permute(1, 0, 2)  # (T, P, 3)
+    return (M * x0[:, :, None, :]).sum(-1) + C
+
+
+def _all_vertices(pb: _Problem, p: _Params) -> torch.Tensor:
+    """Every vertex (T, N, 3), normalised units (call under no_grad)."""
+    Rn, cn, Rg, _ = _node_transforms(pb, p)
+    return _global(_apply(pb.W, pb.x0, Rn, cn), pb, Rg, p)
+
+
+def _coverage_targets(pb: _Problem, q: np.ndarray, covered: np.ndarray) -> tuple | None:
+    """For every mask pixel not covered: (frame, nearest sample of that frame, pixel centre).
+
+    One k-d tree for all frames: frame t's points are lifted to the plane z = t·(2S), farther apart than
+    any two points in one frame, so the nearest neighbour is always in the pixel's own frame.
+    """
+    miss = pb.fg & ~covered
+    if not miss.any():
+        return None
+    t, i, j = np.nonzero(miss)
+    lift = 2.0 * pb.S
+    T, M = q.shape[:2]
+    pts = np.concatenate([q.reshape(-1, 2), np.repeat(np.arange(T) * lift, M)[:, None]], axis=1)
+    pix = np.stack([j + 0.5, i + 0.5], axis=1)
+    _, k = cKDTree(pts).query(np.concatenate([pix, (t * lift)[:, None]], axis=1))
+    return torch.as_tensor(t), torch.as_tensor(k % M), torch.as_tensor(pix, dtype=torch.float32)
+
+
+def refine_sequence(
+    cond: np.ndarray,
+    faces: np.ndarray,
+    init: np.ndarray,
+    masks: np.ndarray,
+    mode: str | RefineSettings = "fast",
+    *,
+    seed: int = 0,
+    progress: Any = None,
+) -> RefineResult:
+    """Refine ``init`` (T, N, 3), an animation of ``cond`` (N, 3) with ``faces`` (F, 3), so its silhouettes
+    seen by the camera of DESIGN.md §3 match ``masks`` (T, S, S), the video's framed silhouettes.
+
+    ``mode`` is ``"fast"``, ``"full"`` or explicit :class:`RefineSettings`. Deterministic for a given
+    ``seed`` (surface samples) and thread count. ``progress(fraction)`` is called now and then.
+    """
+    cfg = MODES[mode] if isinstance(mode, str) else mode
+    t_start = time.perf_counter()
+    cond = np.asarray(cond, dtype=np.float64)
+    init = np.asarray(init, dtype=np.float64)
+    masks = np.asarray(masks, dtype=np.float32)
+    if init.ndim != 3 or init.shape[1:] != cond.shape or masks.ndim != 3 or masks.shape[0] != init.shape[0]:
+        raise ValueError(f"shapes: cond {cond.shape}, init {init.shape}, masks {masks.shape}")
+    pb = _Problem(cond, faces, init, masks, cfg, seed)
+    p = _Params(pb.T, len(pb.node_idx))
+    iou_start = _iou(pb.render(pb.x0.numpy()), pb.fg)
+    nbr = torch.as_tensor(pb.nbr)
+    e0, e1 = pb.e_local[:, 0], pb.e_local[:, 1]
+    fgc = torch.as_tensor(pb.fg_count, dtype=torch.float32)
+    ns2 = pb.node_spacing ** 2
+    total = cfg.iters_global + cfg.iters
+    opt = torch.optim.Adam([
+        {"params": [p.g_rot, p.g_roll], "lr": cfg.lr_global_rot},
+        {"params": [p.g_shift], "lr": cfg.lr_global_trans},
+        {"params": [p.rot], "lr": 0.0},
+        {"params": [p.trans], "lr": 0.0},
+    ])
+    losses: dict[str, float] = {}
+    tgt = None
+    it = 0
+    for it in range(total):
+        if it == cfg.iters_global:  # second stage: the nodes move too
+            opt.param_groups[2]["lr"] = cfg.lr_rot
+            opt.param_groups[3]["lr"] = cfg.lr_trans
+        covered = None
+        if it % cfg.cover_every == 0:  # refit camera and framing; which mask pixels the mesh misses
+            with torch.no_grad():
+                x_all = _all_vertices(pb, p).double().numpy()
+                pb.refit(x_all)
+                covered = pb.render(x_all)
+        Rn, cn, Rg, nodes = _node_transforms(pb, p)
+        xp = _global(_apply(pb.Wp, pb.xp0, Rn, cn), pb, Rg, p)  # (T, P, 3)
+        q = pb.project(xp[:, :pb.M])  # (T, M, 2) framed pixels of the surface samples
+        grid = (q / pb.S * 2.0 - 1.0)[:, None]  # (T, 1, M, 2) for grid_sample (align_corners=False)
+        d_out = torch.nn.functional.grid_sample(pb.dt, grid, mode="bilinear", padding_mode="border",
+                                                align_corners=False)[:, 0, 0]  # (T, M)
+        l_out = (d_out ** 2).mean()
+        if covered is not None:  # nearest samples of the missed pixels, kept until the next refit
+            tgt = _coverage_targets(pb, q.detach().numpy(), covered)
+        if tgt is None:
+            l_cov = q.new_zeros(())
+        else:
+            tt, jj, pix = tgt
+            dist = ((q[tt, jj] - pix).norm(dim=-1) - cfg.cover_tol_px).clamp_min(0.0)
+            l_cov = (dist ** 2 / fgc[tt]).sum() / pb.T
+        # Rigidity: edge lengths against the condition mesh, ARAP between neighbouring nodes.
+        le = (xp[:, e0] - xp[:, e1]).norm(dim=-1)  # (T, E')
+        l_edge = (((le - pb.l0) / pb.l_mean) ** 2).mean() if le.numel() else q.new_zeros(())
+        if nbr.shape[1]:
+            gj, gk = pb.g0[:, :, None], pb.g0[:, nbr]  # (T, K, 1, 3), (T, K, k, 3)
+            pred = (Rn[:, :, None] * (gk - gj)[..., None, :]).sum(-1) + gj + p.trans[:, :, None]
+            l_arap = ((pred - gk - p.trans[:, nbr]) ** 2).sum(-1).mean() / ns2
+        else:
+            l_arap = q.new_zeros(())
+        # Temporal smoothness and depth.
+        acc = nodes[2:] - 2 * nodes[1:-1] + nodes[:-2]  # (T - 2, K, 3)
+        l_acc = (acc ** 2).sum(-1).mean() / ns2 if acc.numel() else q.new_zeros(())
+        l_depth = ((nodes[..., 2] - pb.g0[..., 2]) ** 2).mean() / ns2
+        loss = (cfg.w_out * l_out + cfg.w_cov * l_cov + cfg.w_edge * l_edge + cfg.w_arap * l_arap
+                + cfg.w_acc * l_acc + cfg.w_depth * l_depth)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses = {k: float(v.detach()) for k, v in (("total", loss), ("outside", l_out), ("coverage", l_cov),
+                  ("edge", l_edge), ("arap", l_arap), ("acc", l_acc), ("depth", l_depth))}
+        if progress is not None and it % 10 == 0:
+            progress(it / total)
+        if cfg.max_seconds is not None and time.perf_counter() - t_start > cfg.max_seconds:
+            break
+    with torch.no_grad():
+        xn = _all_vertices(pb, p).double().numpy()
+    pb.refit(xn)
+    iou_end = _iou(pb.render(xn), pb.fg)
+    frames = xn * pb.scale + pb.centre
+    return RefineResult(frames=frames, iou_start=iou_start, iou_end=iou_end, iterations=it + 1,
+                        seconds=time.perf_counter() - t_start, losses=losses)
+
+
+def settings(mode: str, **overrides: Any) -> RefineSettings:
+    """The settings of ``mode`` with some fields replaced (for experiments and benchmarks)."""
+    return replace(MODES[mode], **overrides)
+
+
+# ------------------------------------------------------------------------------------ the job's step
+@dataclass
+class JobRefinement:
+    """What the pipeline's ``refine`` stage decided: the sequence to use (None: keep the model's) and a report."""
+
+    frames: np.ndarray | None = field(repr=False)
+    report: dict[str, Any]
+
+
+def refine_for_job(
+    cond: np.ndarray,
+    faces: np.ndarray,
+    model_seq: np.ndarray,
+    masks: np.ndarray,
+    iou_fn: Any,
+    mode: str | RefineSettings,
+    start: str = "auto",
+    *,
+    seed: int = 0,
+    progress: Any = None,
+) -> JobRefinement:
+    """The pipeline's refinement step, in the model's frame.
+
+    ``cond`` (N, 3) and ``faces`` are the mesh the model animated (the proxy when there is one),
+    ``model_seq`` (T, N, 3) its output, ``masks`` (T, S, S) the framed video silhouettes and ``iou_fn(seq)``
+    the job's own per-frame silhouette IoU (T,). ``start``: ``"model"``, ``"static"`` (the condition mesh
+    at every frame) or ``"auto"`` (whichever of the two has the higher mean IoU). The refined sequence
+    is kept only when its mean IoU is at least the model's; otherwise the model's output stays.
+    """
+    t0 = time.perf_counter()
+    iou_model = np.asarray(iou_fn(model_seq), dtype=np.float64)
+    static = np.repeat(np.asarray(cond, dtype=np.float64)[None], model_seq.shape[0], axis=0)
+    iou_static = None
+    if start == "auto":
+        iou_static = np.asarray(iou_fn(static), dtype=np.float64)
+        chosen = "static" if iou_static.mean() > iou_model.mean() else "model"
+    else:
+        chosen = start
+    init = static if chosen == "static" else np.asarray(model_seq, dtype=np.float64)
+    res = refine_sequence(cond, faces, init, masks, mode, seed=seed, progress=progress)
+    iou_after = np.asarray(iou_fn(res.frames), dtype=np.float64)
+    used = bool(iou_after.mean() >= iou_model.mean())
+    report = {
+        "mode": mode if isinstance(mode, str) else "custom",
+        "start": chosen,
+        "used": used,
+        "iterations": res.iterations,
+        "seconds": round(time.perf_counter() - t0, 3),
+        "silhouette_iou_before": _per_frame(iou_model),
+        "silhouette_iou_after": _per_frame(iou_after),
+        "start_iou": {"model": float(iou_model.mean()),
+                      "static": None if iou_static is None else float(iou_static.mean())},
+        "edge_distortion": {"model": edge_distortion(np.asarray(model_seq, dtype=np.float64), cond, faces),
+                            "refined": edge_distortion(res.frames, cond, faces)},
+        "losses": {k: round(v, 6) for k, v in res.losses.items()},
+    }
+    return JobRefinement(frames=res.frames if used else None, report=report)
+
+
+def _per_frame(iou: np.ndarray) -> dict[str, Any]:
+    return {"per_frame": [round(float(x), 4) for x in iou], "mean": float(np.mean(iou))}
