@@ -187,7 +187,7 @@ paths:
                   description: Render the preview MP4.
                   type: boolean
                 refine:
-                  default: fast
+                  default: 'off'
                   description: Test-time silhouette refinement of the model's output
                     (docs/refine.md).
                   enum:
@@ -734,7 +734,7 @@ components:
           - full
           title: Refine
           description: Test-time silhouette refinement of the model's output (docs/refine.md).
-          default: fast
+          default: 'off'
         refine_start:
           type: string
           enum:

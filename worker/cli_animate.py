@@ -68,7 +68,7 @@ def animate(
     device: Annotated[str, typer.Option(help="cpu, cuda or auto.")] = "cpu",
     quantize: Annotated[str, typer.Option(help="Morph targets as float32 or int16.")] = "float32",
     preview: Annotated[bool, typer.Option(help="Write the preview MP4.")] = True,
-    refine: Annotated[str | None, typer.Option(help="Silhouette refinement: off, fast or full (default fast).")] = None,
+    refine: Annotated[str | None, typer.Option(help="Silhouette refinement: off, fast or full (default off).")] = None,
     refine_start: Annotated[
         str | None, typer.Option(help="Refine from: auto, model or static (default: auto).")
     ] = None,

@@ -33,7 +33,7 @@ class AnimateParams(BaseModel):
     quantize: Literal["float32", "int16"] = Field("float32", description="Encoding of the morph targets.")
     preview: bool = Field(True, description="Render the preview MP4.")
     refine: Literal["off", "fast", "full"] = Field(
-        "fast", description="Test-time silhouette refinement of the model's output (docs/refine.md)."
+        "off", description="Test-time silhouette refinement of the model's output (docs/refine.md)."
     )
     refine_start: Literal["auto", "model", "static"] = Field(
         "auto", description="Refine from the model's output, the static mesh, or whichever fits the video better."

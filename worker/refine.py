@@ -465,12 +465,9 @@ def refine_for_job(
     t0 = time.perf_counter()
     iou_model = np.asarray(iou_fn(model_seq), dtype=np.float64)
     static = np.repeat(np.asarray(cond, dtype=np.float64)[None], model_seq.shape[0], axis=0)
-    iou_static = None
-    if start == "auto":
-        iou_static = np.asarray(iou_fn(static), dtype=np.float64)
-        chosen = "static" if iou_static.mean() > iou_model.mean() else "model"
-    else:
-        chosen = start
+    iou_static = np.asarray(iou_fn(static), dtype=np.float64)
+    better = "static" if iou_static.mean() > iou_model.mean() else "model"
+    chosen = better if start == "auto" else start
     init = static if chosen == "static" else np.asarray(model_seq, dtype=np.float64)
     res = refine_sequence(cond, faces, init, masks, mode, seed=seed, progress=progress)
     iou_after = np.asarray(iou_fn(res.frames), dtype=np.float64)
@@ -483,8 +480,7 @@ def refine_for_job(
         "seconds": round(time.perf_counter() - t0, 3),
         "silhouette_iou_before": _per_frame(iou_model),
         "silhouette_iou_after": _per_frame(iou_after),
-        "start_iou": {"model": float(iou_model.mean()),
-                      "static": None if iou_static is None else float(iou_static.mean())},
+        "start_iou": {"model": float(iou_model.mean()), "static": float(iou_static.mean())},
         "edge_distortion": {"model": edge_distortion(np.asarray(model_seq, dtype=np.float64), cond, faces),
                             "refined": edge_distortion(res.frames, cond, faces)},
         "losses": {k: round(v, 6) for k, v in res.losses.items()},
