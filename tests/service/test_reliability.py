@@ -240,7 +240,7 @@ def test_sigterm_with_a_short_grace_then_sigkill_is_retried_on_the_other_worker(
     print(
         f"SIGTERM + SIGKILL after {STOP_GRACE_S:.0f} s (killed at stage {at_kill['progress']['stage']}): "
         f"retried {detected:.1f} s after the kill, {job['status']} {total:.1f} s after it; "
-        f"the job behind it {queued['status']}"
+        f"the second job {queued['status']}"
     )
     assert victim.popen.returncode == -signal.SIGKILL
     assert job["status"] == "succeeded" and job["metrics"]["attempts"] == 2, job
@@ -320,20 +320,23 @@ class Supervisor:
         return next(w for w in self.generations if w.name == name)
 
 
-@pytest.mark.slow  # 200 model runs + 4 model loads: ~4 min on an idle 2-core machine, far more on a busy one
+@pytest.mark.slow  # 200 model runs + 4 model loads: measured 22 min (6.6 s/job) on 2 cores shared with training
 def test_soak_200_jobs_on_a_recycled_worker(
     api: Api, stack: Stack, tiny_inputs: tuple[Path, Path], own_workers: None
 ) -> None:
     """200 sequential tiny jobs on one SimpleWorker started with ``--max-jobs 50`` and restarted when it
-    exits (:class:`Supervisor`). Each generation serves exactly 50 jobs and exits 0. Its memory after
-    its first job (just after each recycle) and after its 49th (the last one it surely is still alive
-    for) stays within 10 % of the first generation's. Every job id succeeds exactly once (one
-    attempt, one set of outputs); nothing fails, retries or stays queued.
+    exits (:class:`Supervisor`). Each generation serves exactly 50 jobs and exits 0; every job id
+    succeeds exactly once (one attempt, one set of outputs); nothing fails, retries or stays queued.
 
-    The bound is checked on the anonymous part of the RSS (heap, tensors: what a leak grows; with no
-    swap the kernel cannot page it out). The whole RSS is printed too: its file-backed part (the
-    mapped torch and numba libraries, ~1/3 of it) moves with the kernel's page reclaim, not with the
-    worker (two fresh workers measured 525 and 579 MiB after the same job on this machine).
+    Memory is the anonymous part of the RSS (heap, tensors: what a leak grows; with no swap the
+    kernel cannot page it out), measured after every job; the whole RSS is printed too (its
+    file-backed part, the mapped torch/numba libraries, moves with the kernel's page reclaim). Checked:
+    after each recycle (a generation's first job) and after its 49th job (the last one it surely is
+    still alive for), memory is at most 10 % above the first generation's; within a generation, job
+    49 is at most 10 % above job 1. A generation BELOW the first is not a failure: the first one
+    typically holds numba's JIT (about 60 MiB anonymous when its cache is cold, measured) and fresh
+    processes differ by up to ~15 % anyway (measured: 381, 351, 306, 307 MiB after job 1 of four
+    generations, each flat over its 50 jobs).
     """
     n_gen = SOAK_JOBS // MAX_JOBS
     sup = Supervisor(stack, MAX_JOBS, n_gen)
@@ -385,7 +388,9 @@ def test_soak_200_jobs_on_a_recycled_worker(
     assert [sum(1 for j in ids if runner[j] == g) for g in gens] == [MAX_JOBS] * n_gen
     assert sup.exit_codes == [0] * n_gen
     for values in ([a for _, a in first], [a for _, a in late]):
-        assert all(abs(v - values[0]) <= 0.10 * values[0] for v in values), mib(values)
+        assert all(v <= 1.10 * values[0] for v in values), f"grew past the first generation: {mib(values)} MiB"
+    for (_, a1), (_, a49), g in zip(first, late, gens, strict=True):
+        assert a49 <= 1.10 * a1, f"{g} grew from {a1 >> 20} to {a49 >> 20} MiB over its jobs"
     for jid in ids:
         job = api.job(jid)
         assert job["status"] == "succeeded" and job["metrics"]["attempts"] == 1, job
