@@ -39,6 +39,20 @@ class ModelOutput:
     num_tokens: int = 0
 
 
+def native_bf16(device: torch.device) -> bool:
+    """Whether bf16 autocast pays on ``device``: CUDA, or a CPU with AMX tiles or AVX512-BF16.
+
+    torch exposes the CPU checks only as private helpers; when they are missing, say no (fp32 is
+    always correct, bf16 is only an optimisation).
+    """
+    if device.type == "cuda":
+        return True
+    if device.type != "cpu":
+        return False
+    checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
+    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in checks)
+
+
 class ModelRunner:
     """A loaded model (config, VAE, DiT, video encoder, latent statistics) ready to animate meshes."""
 
@@ -59,7 +73,9 @@ class ModelRunner:
         self.video_encoder = video_encoder
         self.stats = stats
         self.device = torch.device(device)
-        self.autocast_bf16 = autocast_bf16
+        # bf16 only where the hardware computes it natively: emulated on an AVX2-only CPU it made the
+        # small preset's 5k-vertex sample 3.6 s against fp32's (see native_bf16)
+        self.autocast_bf16 = autocast_bf16 and native_bf16(self.device)
         self.lock = threading.Lock()  # one job at a time per loaded model
 
     @classmethod
