@@ -322,3 +322,21 @@ class Api:
             return j if j["status"] in statuses else None
 
         return wait_until(poll, timeout_s, f"job {job_id} in {statuses}", interval_s=0.1)
+
+
+def fault_tolerant_stack(root: Path, model_weights: Path, heartbeat_ttl_s: float = 3) -> Stack:
+    """The stack of the lifecycle and reliability tests: AOF on, a short heartbeat TTL, a fast reaper,
+    120 s job timeout. Skips the test when ``redis-server`` is not installed."""
+    import pytest
+
+    if not Path("/usr/bin/redis-server").exists():
+        pytest.skip("redis-server is not installed")
+    return Stack(
+        root,
+        model_weights,
+        appendonly=True,
+        heartbeat_ttl_s=heartbeat_ttl_s,
+        heartbeat_interval_s=0.5,
+        reaper_interval_s=1.0,
+        job_timeout_s=120,
+    )

@@ -22,7 +22,7 @@ from typing import Any
 import psutil
 import pytest
 
-from tests.service.stack import REPO, Api, Proc, Stack, rss_bytes, wait_until
+from tests.service.stack import REPO, Api, Proc, Stack, fault_tolerant_stack, rss_bytes, wait_until
 from worker.pipeline import STAGES
 
 HEARTBEAT_TTL_S = 3
@@ -34,17 +34,7 @@ STAGE_ORDER = list(STAGES)
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory, model_weights: Path) -> Iterator[Stack]:
-    if not Path("/usr/bin/redis-server").exists():
-        pytest.skip("redis-server is not installed")
-    s = Stack(
-        tmp_path_factory.mktemp("reliability"),
-        model_weights,
-        appendonly=True,
-        heartbeat_ttl_s=HEARTBEAT_TTL_S,
-        heartbeat_interval_s=0.5,
-        reaper_interval_s=1.0,
-        job_timeout_s=120,
-    )
+    s = fault_tolerant_stack(tmp_path_factory.mktemp("reliability"), model_weights, HEARTBEAT_TTL_S)
     yield s
     s.close()
 
