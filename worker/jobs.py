@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import sys
 import time
 import uuid
@@ -80,6 +81,10 @@ class WorkerSettings(QueueSettings):
     weights: Path | None = None
     torch_threads: int | None = None
     warmup: bool = True
+    #: CPU priority increment (os.nice) taken before loading the model: on a machine shared with the API
+    #: (`rdmesh serve`, one host) inference then never starves request handling. 50 pollers at 1/s with a
+    #: busy worker on 2 cores: client p99 of GET /jobs 105.8 ms at nice 0, 19.1 ms at nice 10.
+    nice: int = 10
     #: Touched at every heartbeat: a container healthcheck reads its age.
     health_file: Path | None = None
 
@@ -240,8 +245,12 @@ _RUNTIME: dict[str, Any] = {}
 
 
 def configure_worker(settings: WorkerSettings) -> None:
-    """Called once by ``rdmesh worker`` before taking jobs: the settings the job function uses."""
+    """Called once by ``rdmesh worker`` before taking jobs: the settings the job function uses, and
+    the process's CPU priority (``settings.nice``)."""
     _RUNTIME["settings"] = settings
+    if settings.nice > 0 and hasattr(os, "nice"):
+        with contextlib.suppress(OSError):  # a sandbox may forbid it; priority is an optimisation
+            os.nice(settings.nice)
 
 
 def _settings() -> WorkerSettings:

@@ -256,6 +256,8 @@ def test_max_jobs_ends_the_worker_after_n_jobs(
     process; a third job stays queued for that process (here canceled, so later tests start clean)."""
     w = stack.start_worker(args=["--max-jobs", "2"])
     stack.wait_worker_ready(w)
+    # the worker yields the CPU to the API on a shared machine (WorkerSettings.nice, default 10)
+    assert psutil.Process(w.popen.pid).nice() >= psutil.Process().nice() + 10
     ids = [api.submit(*tiny_inputs, params={**TINY, "seed": i}).json()["id"] for i in range(3)]
     for jid in ids[:2]:
         job = api.wait_status(jid, TERMINAL, 120)
