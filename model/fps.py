@@ -38,9 +38,34 @@ __all__ = [
 
 
 @numba.njit(cache=True, nogil=True)
+def _plain_step(xt, length, last, best, dist):  # pragma: no cover - jit compiled
+    """One step over every point: distances to point ``last``, running minima ``best`` updated in
+    place; returns the arg-max of ``best`` (ties to the lowest index). ``dist``: (N,) scratch."""
+    for p in range(length):
+        dist[p] = np.float32(0.0)
+    for c in range(xt.shape[0]):  # feature by feature, as pytorch3d accumulates
+        y = xt[c, last]
+        row = xt[c]
+        for p in range(length):
+            d = row[p] - y
+            dist[p] += d * d
+    arg = 0
+    top = np.float32(-1.0)
+    for p in range(length):
+        v = best[p]
+        dp = dist[p]
+        if dp < v:
+            v = dp
+            best[p] = v
+        if v > top:
+            top = v
+            arg = p
+    return arg
+
+
+@numba.njit(cache=True, nogil=True)
 def _fps_kernel(xt, length, k, out):  # pragma: no cover - jit compiled
     """xt: (C, N) float32 feature-major; writes min(k, length) indices into out (k,)."""
-    c_dim = xt.shape[0]
     m = min(k, length)
     if m <= 0:
         return
@@ -49,27 +74,8 @@ def _fps_kernel(xt, length, k, out):  # pragma: no cover - jit compiled
     last = 0
     out[0] = 0
     for i in range(1, m):
-        for p in range(length):
-            dist[p] = np.float32(0.0)
-        for c in range(c_dim):  # feature by feature, as pytorch3d accumulates
-            y = xt[c, last]
-            row = xt[c]
-            for p in range(length):
-                d = row[p] - y
-                dist[p] += d * d
-        arg = 0
-        top = np.float32(-1.0)
-        for p in range(length):
-            v = best[p]
-            dp = dist[p]
-            if dp < v:
-                v = dp
-                best[p] = v
-            if v > top:
-                top = v
-                arg = p
-        out[i] = arg
-        last = arg
+        last = _plain_step(xt, length, last, best, dist)
+        out[i] = last
 
 
 @numba.njit(cache=True, nogil=True)
@@ -125,24 +131,8 @@ def _fps_kernel_pruned(xt, xr, pt, res, length, k, out, rel, abs_tol):  # pragma
                     top = v
                     arg = p
         else:
-            for p in range(length):
-                work[p] = np.float32(0.0)
-            for c in range(c_dim):
-                y = xt[c, last]
-                row = xt[c]
-                for p in range(length):
-                    d = row[p] - y
-                    work[p] += d * d
+            arg = _plain_step(xt, length, last, best, work)
             n_exact += length
-            for p in range(length):
-                v = best[p]
-                dp = work[p]
-                if dp < v:
-                    v = dp
-                    best[p] = v
-                if v > top:
-                    top = v
-                    arg = p
         out[i] = arg
         last = arg
     return n_exact
