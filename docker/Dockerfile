@@ -23,6 +23,8 @@ COPY pyproject.toml README.md ./
 COPY model ./model
 COPY worker ./worker
 COPY service ./service
+# the vendored three.js joins the page before install: both ship as the service package's data
+COPY --from=web /src/service/static/vendor ./service/static/vendor
 RUN python -m venv /opt/venv \
  && if [ -n "$TORCH_INDEX_URL" ]; then \
       /opt/venv/bin/pip install --index-url "$TORCH_INDEX_URL" "torch==2.13.0"; \
@@ -39,9 +41,6 @@ ENV PATH=/opt/venv/bin:$PATH \
     RDMESH_STORAGE_ROOT=/data/storage \
     RDMESH_HEALTH_FILE=/tmp/rdmesh-worker.alive
 COPY --from=build /opt/venv /opt/venv
-# The page (service/static) beside the installed service package, with the vendored three.js.
-COPY service/static /opt/venv/lib/python3.11/site-packages/service/static
-COPY --from=web /src/service/static/vendor /opt/venv/lib/python3.11/site-packages/service/static/vendor
 # A named volume mounted on /data starts as a copy of this directory, owned by the service user.
 RUN groupadd --gid 10001 rdmesh \
  && useradd --uid 10001 --gid 10001 --no-create-home --shell /usr/sbin/nologin rdmesh \
