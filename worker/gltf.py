@@ -14,9 +14,11 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+import shutil
 import struct
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -389,23 +391,32 @@ def write_glb(doc_json: dict[str, Any], bin_data: bytes) -> bytes:
 class BinaryBuilder:
     """Appends typed arrays to one binary buffer, creating bufferViews and accessors in a JSON doc."""
 
-    def __init__(self, doc_json: dict[str, Any], initial: bytes = b"") -> None:
+    def __init__(self, doc_json: dict[str, Any], initial: bytes = b"", *, spool: BinaryIO | None = None) -> None:
+        """``spool``: a binary file the buffer is written to as it grows instead of being held in memory
+        (a long animation's morph targets); :func:`write_glb_file` then copies it into the GLB."""
         self.doc = doc_json
-        self.parts: list[bytes] = [initial]
-        self.size = len(initial)
+        self.spool = spool
+        self.parts: list[bytes] = []
+        self.size = 0
+        self._append(initial)
         self.doc.setdefault("bufferViews", [])
         self.doc.setdefault("accessors", [])
+
+    def _append(self, payload: bytes) -> None:
+        if self.spool is not None:
+            self.spool.write(payload)
+        else:
+            self.parts.append(payload)
+        self.size += len(payload)
 
     def add_view(self, payload: bytes, target: int | None = None) -> int:
         pad = -self.size % 4
         if pad:
-            self.parts.append(b"\x00" * pad)
-            self.size += pad
+            self._append(b"\x00" * pad)
         view: dict[str, Any] = {"buffer": 0, "byteOffset": self.size, "byteLength": len(payload)}
         if target is not None:
             view["target"] = target
-        self.parts.append(payload)
-        self.size += len(payload)
+        self._append(payload)
         self.doc["bufferViews"].append(view)
         return len(self.doc["bufferViews"]) - 1
 
@@ -450,7 +461,36 @@ class BinaryBuilder:
         return len(self.doc["accessors"]) - 1
 
     def data(self) -> bytes:
+        if self.spool is not None:
+            raise RuntimeError("a spooled buffer is written with write_glb_file")
         return b"".join(self.parts)
+
+
+def write_glb_file(path: str | Path, doc_json: dict[str, Any], builder: BinaryBuilder) -> int:
+    """Write ``doc_json`` and ``builder``'s buffer as a GLB file at ``path`` without joining the buffer
+    in memory (a spooled buffer is copied from its file in blocks); returns the file's size in bytes.
+
+    The buffer entry of ``doc_json`` (``buffers[0].byteLength``) must already be set.
+    """
+    raw = json.dumps(doc_json, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    raw += b" " * (-len(raw) % 4)
+    size = builder.size
+    pad = -size % 4
+    total = 12 + 8 + len(raw) + (8 + size + pad if size else 0)
+    with open(path, "wb") as f:
+        f.write(struct.pack("<4sII", GLB_MAGIC, 2, total))
+        f.write(struct.pack("<II", len(raw), CHUNK_JSON) + raw)
+        if size:
+            f.write(struct.pack("<II", size + pad, CHUNK_BIN))
+            if builder.spool is not None:
+                builder.spool.flush()
+                builder.spool.seek(0)
+                shutil.copyfileobj(builder.spool, f, 1 << 20)
+            else:
+                for part in builder.parts:
+                    f.write(part)
+            f.write(b"\x00" * pad)
+    return total
 
 
 def _json_number(v: Any, ctype: int) -> float | int:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +32,7 @@ from worker.gltf import (
     parse_gltf,
     scene_world_matrices,
     trs_matrix,
-    write_glb,
+    write_glb_file,
 )
 
 #: Default cap on the vertices of an input mesh (before welding); the pipeline decimates above its budget.
@@ -367,91 +368,95 @@ def export_animated_glb(
 ) -> ExportStats:
     """Write ``source`` with one morph target per frame and one weights animation keyed at ``times``.
 
-    frames: (T, N, 3) world positions in the original vertex order of ``source``.
+    frames: (T, N, 3) world positions in the original vertex order of ``source`` (any float dtype).
     times:  (T,) strictly increasing seconds; at ``times[i]`` the mesh shows ``frames[i]``.
     Nodes, materials, textures and UVs are kept; the source's animations (and skins, which are
     baked into the base pose) are dropped. ``int16`` writes KHR_mesh_quantization SHORT targets
     with the dequantisation step carried by the morph weights.
+
+    Memory: frames are converted one at a time and the binary buffer is spooled to a temporary file
+    beside ``out``, so a long animation costs little beyond ``frames`` itself. The weights animation
+    holds T × T floats (glTF keys every target's weight at every keyframe): 3.2 MB at 900 frames.
     """
-    frames = np.asarray(frames, dtype=np.float64)
+    frames = np.asarray(frames)
     times = np.asarray(times, dtype=np.float64).reshape(-1)
     T = times.shape[0]
     if frames.shape != (T, source.n_vertices, 3):
         raise InvalidParameters(
             "bad_frames", f"frames must be ({T}, {source.n_vertices}, 3), got {tuple(frames.shape)}"
         )
-    if T == 0 or not np.all(np.isfinite(frames)) or not np.all(np.isfinite(times)):
+    if T == 0 or not np.isfinite(frames).all() or not np.all(np.isfinite(times)):
         raise InvalidParameters("bad_frames", "frames and times must be non-empty and finite")
     if T > 1 and not np.all(np.diff(times) > 0):
         raise InvalidParameters("bad_times", "keyframe times must be strictly increasing")
     if quantize not in ("float32", "int16"):
         raise InvalidParameters("bad_quantize", f"quantize must be float32 or int16, not {quantize!r}")
 
-    doc = copy.deepcopy(source.document.json)
-    builder = BinaryBuilder(doc, _merged_buffer(doc, source.document.buffers))
-    doc.pop("animations", None)
-    _drop_skins(doc, source.instances)
-    node_mesh = _unshare_meshes(doc, source.instances)
-
-    # Group instances by the (possibly duplicated) mesh they now draw.
-    by_mesh: dict[int, list[PrimitiveInstance]] = {}
-    for inst in source.instances:
-        by_mesh.setdefault(node_mesh[inst.node], []).append(inst)
-
-    target_bytes = 0
-    mesh_scale: dict[int, float] = {}
-    for mi, insts in by_mesh.items():
-        mesh = doc["meshes"][mi]
-        deltas = []
-        for inst in insts:
-            local = _transform(np.linalg.inv(inst.world), frames[:, inst.start : inst.start + inst.count])
-            deltas.append(local - inst.local_positions[None])
-        scale = 1.0
-        if quantize == "int16":
-            peak = max(float(np.abs(d).max()) for d in deltas)
-            scale = peak / 32767.0 if peak > 0 else 1.0
-        mesh_scale[mi] = scale
-        for inst, delta in zip(insts, deltas, strict=True):
-            prim = mesh["primitives"][inst.primitive]
-            if inst.rewrite_base:
-                prim["attributes"]["POSITION"] = builder.add_accessor(
-                    inst.local_positions.astype(np.float32), "VEC3", with_bounds=True, target=34962
-                )
-            # Skins are baked into the base pose and dropped, so their vertex attributes go too.
-            for attr in [a for a in prim["attributes"] if a.startswith(("JOINTS_", "WEIGHTS_"))]:
-                del prim["attributes"][attr]
-            targets = []
-            for t in range(T):
-                if quantize == "int16":
-                    arr = np.round(delta[t] / scale).astype(np.int16)
-                else:
-                    arr = delta[t].astype(np.float32)
-                acc = builder.add_accessor(arr, "VEC3", with_bounds=True, target=34962)
-                targets.append({"POSITION": acc})
-                target_bytes += doc["bufferViews"][doc["accessors"][acc]["bufferView"]]["byteLength"]
-            prim["targets"] = targets
-        mesh["weights"] = [scale] + [0.0] * (T - 1)
-        extras = mesh.get("extras") if isinstance(mesh.get("extras"), dict) else {}
-        mesh["extras"] = {**extras, "targetNames": [f"frame_{t:04d}" for t in range(T)]}
-    for inst in source.instances:
-        doc["nodes"][inst.node].pop("weights", None)
-
-    _add_weights_animation(doc, builder, times, node_mesh, mesh_scale)
-    if quantize == "int16":
-        for key in ("extensionsUsed", "extensionsRequired"):
-            exts = doc.setdefault(key, [])
-            if "KHR_mesh_quantization" not in exts:
-                exts.append("KHR_mesh_quantization")
-    bin_data = builder.data()
-    doc["buffers"] = [{"byteLength": len(bin_data) + (-len(bin_data) % 4)}]
-    doc.setdefault("asset", {})["generator"] = "rdmesh"
-    payload = write_glb(doc, bin_data)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_bytes(payload)
+    doc = copy.deepcopy(source.document.json)
+    with tempfile.TemporaryFile(dir=out.parent, prefix=".glb-spool-") as spool:
+        builder = BinaryBuilder(doc, _merged_buffer(doc, source.document.buffers), spool=spool)
+        doc.pop("animations", None)
+        _drop_skins(doc, source.instances)
+        node_mesh = _unshare_meshes(doc, source.instances)
+
+        # Group instances by the (possibly duplicated) mesh they now draw.
+        by_mesh: dict[int, list[PrimitiveInstance]] = {}
+        for inst in source.instances:
+            by_mesh.setdefault(node_mesh[inst.node], []).append(inst)
+
+        target_bytes = 0
+        mesh_scale: dict[int, float] = {}
+        for mi, insts in by_mesh.items():
+            mesh = doc["meshes"][mi]
+            inverse = [np.linalg.inv(inst.world) for inst in insts]
+
+            def delta(j: int, t: int, insts: list[PrimitiveInstance] = insts, inverse: list = inverse) -> np.ndarray:
+                inst = insts[j]  # (count, 3) float64: frame t in the primitive's local space, minus its base
+                local = _transform(inverse[j], np.asarray(frames[t, inst.start : inst.start + inst.count], np.float64))
+                return local - inst.local_positions
+
+            scale = 1.0
+            if quantize == "int16":
+                peak = max(float(np.abs(delta(j, t)).max()) for j in range(len(insts)) for t in range(T))
+                scale = peak / 32767.0 if peak > 0 else 1.0
+            mesh_scale[mi] = scale
+            for j, inst in enumerate(insts):
+                prim = mesh["primitives"][inst.primitive]
+                if inst.rewrite_base:
+                    prim["attributes"]["POSITION"] = builder.add_accessor(
+                        inst.local_positions.astype(np.float32), "VEC3", with_bounds=True, target=34962
+                    )
+                # Skins are baked into the base pose and dropped, so their vertex attributes go too.
+                for attr in [a for a in prim["attributes"] if a.startswith(("JOINTS_", "WEIGHTS_"))]:
+                    del prim["attributes"][attr]
+                targets = []
+                for t in range(T):
+                    d = delta(j, t)
+                    arr = np.round(d / scale).astype(np.int16) if quantize == "int16" else d.astype(np.float32)
+                    acc = builder.add_accessor(arr, "VEC3", with_bounds=True, target=34962)
+                    targets.append({"POSITION": acc})
+                    target_bytes += doc["bufferViews"][doc["accessors"][acc]["bufferView"]]["byteLength"]
+                prim["targets"] = targets
+            mesh["weights"] = [scale] + [0.0] * (T - 1)
+            extras = mesh.get("extras") if isinstance(mesh.get("extras"), dict) else {}
+            mesh["extras"] = {**extras, "targetNames": [f"frame_{t:04d}" for t in range(T)]}
+        for inst in source.instances:
+            doc["nodes"][inst.node].pop("weights", None)
+
+        _add_weights_animation(doc, builder, times, node_mesh, mesh_scale)
+        if quantize == "int16":
+            for key in ("extensionsUsed", "extensionsRequired"):
+                exts = doc.setdefault(key, [])
+                if "KHR_mesh_quantization" not in exts:
+                    exts.append("KHR_mesh_quantization")
+        doc["buffers"] = [{"byteLength": builder.size + (-builder.size % 4)}]
+        doc.setdefault("asset", {})["generator"] = "rdmesh"
+        tmp = out.with_name(out.name + ".tmp")
+        size = write_glb_file(tmp, doc, builder)
     tmp.replace(out)
-    return ExportStats(path=out, bytes=len(payload), frames=T, vertices=source.n_vertices, target_bytes=target_bytes)
+    return ExportStats(path=out, bytes=size, frames=T, vertices=source.n_vertices, target_bytes=target_bytes)
 
 
 def _merged_buffer(doc: dict[str, Any], buffers: list[bytes]) -> bytes:
@@ -515,7 +520,8 @@ def _add_weights_animation(
         scale = mesh_scale[mi]
         if scale not in sampler_of_scale:
             # Keyframe i: weight ``scale`` on target i, zero elsewhere; LINEAR blends neighbours.
-            out = (np.eye(T, dtype=np.float64) * scale).astype(np.float32).reshape(-1)
+            out = np.zeros(T * T, dtype=np.float32)
+            out[:: T + 1] = scale
             out_acc = builder.add_accessor(out, "SCALAR")
             samplers.append({"input": time_acc, "output": out_acc, "interpolation": "LINEAR"})
             sampler_of_scale[scale] = len(samplers) - 1
