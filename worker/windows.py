@@ -1,0 +1,149 @@
+"""Chained windows for videos longer than the model's T frames: the plan, the cross-fade and the seams.
+
+A video of ``n`` frames (n > T) is cut into windows of T frames that start every ``T - overlap``
+frames, so consecutive windows share ``overlap`` frames and no frame lies in more than two windows
+(``overlap <= T / 2``). The last window starts on the same grid and holds the frames that are left
+(more than ``overlap`` of them); the model still sees T frames, its last real frame held.
+
+Window ``k + 1`` is conditioned on the result of window ``k`` at the first shared frame, so where
+the two meet they start from the same pose; over the shared frames the result fades from window ``k``
+to window ``k + 1`` with a raised-cosine weight (:func:`crossfade_weights`), which leaves the pure
+frames on either side untouched and has zero slope at both ends.
+
+:class:`Stitcher` writes each window's frames into one preallocated (n, M, 3) float32 sequence as the
+windows arrive, so a job holds one window's working data plus the output positions it must export.
+:func:`seam_velocity` measures what a seam does to the motion (the acceptance figure of issue 11).
+Nothing here imports torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_CHUNK = 64  # frames per chunk of the seam measurement
+
+__all__ = ["Stitcher", "Window", "crossfade_weights", "plan_windows", "seam_velocity", "window_count"]
+
+
+@dataclass(frozen=True)
+class Window:
+    """One window of a plan: frames ``start .. stop-1`` of the chosen span (``stop - start <= size``)."""
+
+    index: int
+    start: int  # first frame (index into the animated span, 0 = the first frame used)
+    stop: int  # one past the last real frame
+    size: int  # T: frames the model sees (real frames, then the last one held)
+    overlap: int  # frames shared with the previous window (0 for the first)
+
+    @property
+    def frames(self) -> int:
+        """Real frames in the window."""
+        return self.stop - self.start
+
+
+def window_count(n: int, T: int, overlap: int) -> int:
+    """Windows needed for ``n`` frames: 1 when n <= T, else 1 + ceil((n - T) / (T - overlap))."""
+    _check(T, overlap)
+    if n <= T:
+        return 1
+    stride = T - overlap
+    return 1 + -(-(n - T) // stride)
+
+
+def plan_windows(n: int, T: int, overlap: int) -> list[Window]:
+    """The windows covering frames 0..n-1 (see the module docstring)."""
+    if n < 1:
+        raise ValueError("n must be >= 1")
+    L = window_count(n, T, overlap)
+    stride = T - overlap
+    return [
+        Window(index=k, start=k * stride, stop=min(k * stride + T, n), size=T, overlap=0 if k == 0 else overlap)
+        for k in range(L)
+    ]
+
+
+def crossfade_weights(overlap: int) -> np.ndarray:
+    """Weights (overlap,) of the next window on the shared frames: 0.5 (1 - cos(pi (j + 1) / (overlap + 1))).
+
+    They rise from 0 (the frame before the overlap, all previous window) to 1 (the frame after it, all
+    next window), symmetric about one half, with zero slope at both ends.
+    """
+    j = np.arange(1, overlap + 1, dtype=np.float64)
+    return 0.5 * (1.0 - np.cos(np.pi * j / (overlap + 1)))
+
+
+def _check(T: int, overlap: int) -> None:
+    if T < 2:
+        raise ValueError("T must be >= 2")
+    if not 1 <= overlap <= T // 2:
+        raise ValueError(f"overlap must be in [1, {T // 2}] for T = {T}, got {overlap}")
+
+
+class Stitcher:
+    """The output sequence (n, M, 3) float32, written window by window with cross-faded overlaps."""
+
+    def __init__(self, n: int, m: int) -> None:
+        self.seq = np.zeros((n, m, 3), dtype=np.float32)
+        self.written = 0  # frames 0..written-1 hold values
+
+    def add(self, window: Window, frames: np.ndarray) -> None:
+        """Write ``frames`` (window.frames, M, 3) of ``window``; its first ``window.overlap`` frames are
+        blended with what the previous window wrote there."""
+        if frames.shape[0] != window.frames or frames.shape[1:] != self.seq.shape[1:]:
+            raise ValueError(f"window {window.index}: frames {frames.shape}, expected ({window.frames}, ...)")
+        o = window.overlap
+        if window.start + o != self.written and not (window.index == 0 and self.written == 0):
+            raise ValueError(f"window {window.index} starts at {window.start}; {self.written} frames written")
+        if o:
+            w = crossfade_weights(o).astype(np.float32)[:, None, None]
+            prev = self.seq[window.start : window.start + o]
+            self.seq[window.start : window.start + o] = (1.0 - w) * prev + w * frames[:o]
+        self.seq[window.start + o : window.stop] = frames[o:]
+        self.written = window.stop
+
+
+def seam_velocity(seq: np.ndarray, windows: list[Window]) -> tuple[float, list[dict[str, float]]]:
+    """How much each seam changes the motion of ``seq`` (n, M, 3).
+
+    Velocity ``v_t = x_{t+1} - x_t`` per vertex. Inside the windows means the frame steps that touch no
+    shared frame. At a seam whose shared frames are ``a .. b-1`` the velocity jump is ``|v_t - v_{t-1}|``
+    per vertex for every ``t`` in ``a-1 .. b`` (every velocity change the blend can cause); the seam
+    reports its largest mean over vertices (``jump``) and, over the vertices' 95th percentile
+    (``jump_p95``), each divided by the mean ``|v_t|`` inside the two windows that meet there
+    (``ratio``, ``ratio_p95``; ``reference``) and by the mean over all windows (``ratio_global``).
+
+    Returns ``(mean |v| inside all windows, [one dict per seam])``.
+    """
+    n = seq.shape[0]
+    if n < 3:
+        return 0.0, []
+    inside = np.ones(n - 1, dtype=bool)
+    for w in windows[1:]:
+        inside[max(0, w.start - 1) : min(n - 1, w.start + w.overlap)] = False  # steps touching a shared frame
+    speed_sum = np.zeros(n - 1)  # per step: sum over vertices of |v_t|
+    m = seq.shape[1]
+    for i in range(0, n - 1, _CHUNK):  # in chunks: no float64 copy of the whole sequence
+        x = np.asarray(seq[i : min(n, i + _CHUNK + 1)], dtype=np.float64)
+        speed_sum[i : i + x.shape[0] - 1] = np.linalg.norm(np.diff(x, axis=0), axis=-1).sum(axis=1)
+
+    def mean_speed(lo: int, hi: int) -> float:  # mean |v| over inside steps lo..hi-1
+        sel = inside[lo:hi]
+        return float(speed_sum[lo:hi][sel].sum() / (m * sel.sum())) if sel.any() else float("nan")
+
+    reference = mean_speed(0, n - 1)
+    seams = []
+    for k, w in enumerate(windows[1:], start=1):
+        a, b = w.start, w.start + w.overlap
+        lo, hi = max(1, a - 1), min(n - 2, b)
+        x = np.asarray(seq[lo - 1 : hi + 2], dtype=np.float64)
+        jump = np.linalg.norm(x[2:] - 2.0 * x[1:-1] + x[:-2], axis=-1)  # (hi - lo + 1, M): |v_t - v_{t-1}|
+        worst = float(jump.mean(axis=1).max())
+        worst95 = float(np.percentile(jump, 95, axis=1).max())
+        local = mean_speed(windows[k - 1].start, min(n - 1, w.stop))
+        local = max(local, 1e-30)
+        seams.append({"start": int(a), "stop": int(b), "jump": worst, "jump_p95": worst95, "reference": local,
+                      "ratio": worst / local, "ratio_p95": worst95 / local,
+                      "ratio_global": worst / max(reference, 1e-30)})
+    return reference, seams
