@@ -20,7 +20,27 @@ class AnimateParams(BaseModel):
     seed: int = Field(0, ge=0, le=2**31 - 1, description="Seed of every random draw: same seed, same result.")
     start: float = Field(0.0, ge=0.0, le=3600.0, description="Start time in the video, seconds.")
     span: float | None = Field(
-        None, gt=0.0, le=3600.0, description="Resample this many seconds into the model's T frames (default: first T)."
+        None,
+        gt=0.0,
+        le=3600.0,
+        description="Resample this many seconds into the model's T frames: one window (default: every frame).",
+    )
+    windows: Literal["auto", "single"] = Field(
+        "auto",
+        description="auto: every frame from start at the video's own rate, in chained windows of T frames when "
+        "there are more than T; single: one window, the first T frames (or span resampled into T).",
+    )
+    overlap: int = Field(
+        16, ge=1, le=128, description="Frames shared by consecutive windows, cross-faded (at most T/2)."
+    )
+    max_frames: int | None = Field(
+        None, ge=1, le=3600, description="Animate at most this many video frames (default: all; not with span)."
+    )
+    transition: float = Field(
+        1.0,
+        ge=0.0,
+        le=10.0,
+        description="Image input (pose retargeting): seconds the animation takes from the mesh's pose to the image's.",
     )
     segmentation: Literal["auto", "alpha", "threshold", "chroma"] = Field(
         "auto", description="How the subject is separated from the background."
@@ -50,4 +70,6 @@ class AnimateParams(BaseModel):
     def _chroma_needed(self) -> AnimateParams:
         if self.segmentation == "chroma" and self.chroma is None:
             raise ValueError("segmentation=chroma needs a chroma colour")
+        if self.span is not None and self.max_frames is not None:
+            raise ValueError("span resamples the video into the model's T frames: max_frames does not apply")
         return self

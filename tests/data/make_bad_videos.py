@@ -169,9 +169,11 @@ def make_bad(tmp: Path) -> dict[str, dict[str, str]]:
     BAD.mkdir(exist_ok=True)
     cases: dict[str, dict[str, str]] = {}
 
-    def case(name: str, data: bytes, code: str, reason: str, stage: str = "probe") -> None:
+    def case(name: str, data: bytes, code: str, reason: str, stage: str = "probe", **as_input: str) -> None:
         (BAD / name).write_bytes(data)
         cases[name] = {"code": code, "reason": reason, "stage": stage}
+        if as_input:  # what a job (pipeline, service) answers when it reads the file as its "video" input
+            cases[name]["as_input"] = {k.rstrip("_"): v for k, v in as_input.items()}
 
     case("video_empty.mp4", b"", "unsupported_media_type", "empty_file")
     case(
@@ -182,7 +184,10 @@ def make_bad(tmp: Path) -> dict[str, dict[str, str]]:
     )
     rnd = random.Random(20240601).randbytes(4096)
     case("video_random.webm", rnd, "unsupported_media_type", "unrecognized_format")
-    case("video_png_image.mp4", tiny_png(), "unsupported_media_type", "unrecognized_format")
+    # Not a video for the video reader; a job takes a PNG as a still image (pose retargeting): this one,
+    # 4×4 of uniform grey, has no subject.
+    case("video_png_image.mp4", tiny_png(), "unsupported_media_type", "unrecognized_format",
+         code_="no_foreground", reason_="empty")
 
     # Audio only: AAC in MP4.
     p = tmp / "audio.mp4"

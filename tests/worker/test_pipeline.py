@@ -144,6 +144,7 @@ def test_bad_inputs_fail_before_the_model_loads(kind: str, tmp_path) -> None:
             continue  # needs a non-default limit
         mesh = bad / name if kind == "mesh" else EXAMPLE / "mesh.glb"
         video = bad / name if kind == "video" else EXAMPLE / "video.mp4"
+        expected = expected.get("as_input", expected)  # a PNG is a still image to a job
         with pytest.raises(RDMeshError) as info:
             animate(mesh, video, AnimateParams(), tmp_path / "x.glb", runner=None)
         assert (info.value.code, info.value.reason) == (expected["code"], expected["reason"]), name
