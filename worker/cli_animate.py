@@ -40,11 +40,17 @@ class _Bar:
     def __init__(self, enabled: bool) -> None:
         from tqdm import tqdm
 
-        self.bar = tqdm(total=1000, unit="‰", disable=not enabled, bar_format="{desc:<14}{bar}| {elapsed}")
+        self.bar = tqdm(total=1000, unit="‰", disable=not enabled, bar_format="{desc:<18}{bar}| {elapsed}")
+
+        self.windows = ""
 
     def __call__(self, stage: str, fraction: float) -> None:
-        self.bar.set_description_str(stage)
+        self.bar.set_description_str(stage + self.windows)
         self.bar.update(max(0, int(fraction * 1000) - self.bar.n))
+
+    def window(self, k: int, total: int) -> None:
+        """Window ``k`` of ``total`` starts (shown beside the stage when there are several)."""
+        self.windows = f" {k}/{total}" if total > 1 else ""
 
     def close(self) -> None:
         self.bar.close()
@@ -52,7 +58,9 @@ class _Bar:
 
 def animate(
     mesh: Annotated[Path, typer.Argument(help="The static mesh: .glb or .gltf with embedded buffers.")],
-    video: Annotated[Path, typer.Argument(help="The motion: .mp4, .mov, .webm or .gif.")],
+    video: Annotated[
+        Path, typer.Argument(help="The motion: .mp4, .mov, .webm or .gif; or a still image (.png, .jpg, .webp).")
+    ],
     out: Annotated[Path, typer.Option("-o", "--out", help="The animated GLB to write.")] = Path("animation.glb"),
     preset: Annotated[
         str, typer.Option(help="small (the bundled CPU model) or official (released checkpoints + Wan2.2).")
@@ -61,7 +69,17 @@ def animate(
     cfg_scale: Annotated[float | None, typer.Option(help="Classifier-free guidance scale.")] = None,
     seed: Annotated[int, typer.Option(help="Random seed: same seed, same result.")] = 0,
     start: Annotated[float, typer.Option(help="Start time in the video (s).")] = 0.0,
-    span: Annotated[float | None, typer.Option(help="Resample this many seconds into the model's frames.")] = None,
+    span: Annotated[
+        float | None, typer.Option(help="Resample this many seconds into the model's frames (one window).")
+    ] = None,
+    windows: Annotated[
+        str, typer.Option(help="auto (every frame, chained windows past T) or single (the first T frames).")
+    ] = "auto",
+    overlap: Annotated[int, typer.Option(help="Frames shared by consecutive windows (cross-faded).")] = 16,
+    max_frames: Annotated[int | None, typer.Option(help="Animate at most this many video frames.")] = None,
+    transition: Annotated[
+        float, typer.Option(help="Image input: seconds from the mesh's pose to the image's pose.")
+    ] = 1.0,
     segmentation: Annotated[str, typer.Option(help="auto, alpha, threshold or chroma.")] = "auto",
     chroma: Annotated[str | None, typer.Option(help="Background colour R,G,B for chroma.")] = None,
     view: Annotated[float, typer.Option(help="Camera yaw around the subject (deg): 0 front, 90 its left.")] = 0.0,
@@ -75,7 +93,11 @@ def animate(
     weights: Annotated[Path | None, typer.Option(help="Model weights (default: the bundled small model).")] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
-    """Animate MESH to follow VIDEO: writes OUT.glb, OUT_preview.mp4 and OUT_report.json."""
+    """Animate MESH to follow VIDEO: writes OUT.glb, OUT_preview.mp4 and OUT_report.json.
+
+    A video longer than the model's window (T frames) is animated in chained windows; a still image
+    retargets the pose: OUT.glb moves from the mesh's pose to the image's, OUT_posed.glb holds it.
+    """
     from worker.cli import _existing_file
     from worker.pipeline import OutputPaths, get_runner
     from worker.pipeline import animate as run
@@ -87,6 +109,10 @@ def animate(
         seed=seed,
         start=start,
         span=span,
+        windows=windows,
+        overlap=overlap,
+        max_frames=max_frames,
+        transition=transition,
         segmentation=segmentation,
         chroma=_parse_chroma(chroma),
         view=view,
@@ -101,14 +127,23 @@ def animate(
     runner = get_runner(params.preset, params.device, weights) if weights is not None else None
     bar = _Bar(progress and sys.stderr.isatty())
     try:
-        result = run(mesh, video, params, OutputPaths.beside(out), progress=bar, runner=runner)
+        result = run(mesh, video, params, OutputPaths.beside(out), progress=bar, runner=runner, on_window=bar.window)
     finally:
         bar.close()
     rep = result.report
     total = sum(v for k, v in rep["timings_s"].items() if "." not in k)
-    typer.echo(f"animated {rep['input']['mesh']['vertices']:,} vertices over {rep['output']['frames']} frames")
-    typer.echo(f"  mean silhouette IoU {rep['silhouette_iou']['mean']:.3f}, {total:.2f} s")
-    if rep.get("refine"):
+    if rep["input"]["video"]["kind"] == "image":
+        typer.echo(f"posed {rep['input']['mesh']['vertices']:,} vertices like the image "
+                   f"({rep['output']['frames']}-keyframe transition of {rep['retarget']['transition_s']:g} s)")
+        typer.echo(f"  silhouette IoU of the posed mesh {rep['silhouette_iou']['mean']:.3f}, {total:.2f} s")
+    else:
+        typer.echo(f"animated {rep['input']['mesh']['vertices']:,} vertices over {rep['output']['frames']} frames")
+        typer.echo(f"  mean silhouette IoU {rep['silhouette_iou']['mean']:.3f}, {total:.2f} s")
+    if rep.get("windows"):
+        ratios = ", ".join(f"{s['ratio']:.2f}" for s in rep["seams"])
+        typer.echo(f"  {len(rep['windows'])} windows of {rep['model']['T']} frames, overlap {params.overlap}; "
+                   f"seam velocity jump / mean velocity: {ratios}")
+    if rep.get("refine") and "per_window" not in rep["refine"]:
         r = rep["refine"]
         verdict = "kept" if r["used"] else "not kept (no better than the model)"
         typer.echo(f"  refinement ({r['mode']}, from {r['start']}): IoU {r['silhouette_iou_before']['mean']:.3f} -> "
@@ -116,6 +151,8 @@ def animate(
     for w in rep["warnings"]:
         typer.echo(f"  warning: {w}")
     typer.echo(f"wrote {result.paths.animation}")
+    if result.posed is not None:
+        typer.echo(f"wrote {result.paths.posed}")
     if params.preview:
         typer.echo(f"wrote {result.paths.preview}")
     typer.echo(f"wrote {result.paths.report}")
@@ -128,14 +165,23 @@ def evaluate(
     steps: Annotated[int | None, typer.Option(help="Sampler grid points.")] = None,
     weights: Annotated[Path | None, typer.Option(help="Model weights (default: bundled).")] = None,
     refine: Annotated[str, typer.Option(help="Refinement mode of the refined columns: fast, full or off.")] = "fast",
+    image: Annotated[
+        bool, typer.Option("--image", help="Pose retargeting: each clip's first video frame as the image.")
+    ] = False,
 ) -> None:
     """Run the pipeline on every clip and write a markdown table, per-clip PNG strips and a JSON summary.
 
     Columns: the model alone, the model then refinement, and refinement starting from the static mesh
-    (``--refine off`` leaves out the two refined runs).
+    (``--refine off`` leaves out the two refined runs). ``--image``: pose retargeting instead, the
+    clip's first video frame as a PNG; the posed mesh's silhouette IoU with that frame, without and
+    with refinement (``image.md``, ``image.json``).
     """
     import numpy as np
     import torch
+
+    if image:
+        _evaluate_images(clips_dir, out, seed=seed, steps=steps, weights=weights, refine=refine)
+        return
 
     from model.train.metrics import eucd_per_frame
     from worker.pipeline import OutputPaths, get_runner
@@ -242,3 +288,56 @@ def _strip(path: Path, res: Any, gt: Any) -> None:
     bottom = render_framed_silhouettes(gt["seq"][pick].astype(np.float64), gt["faces"], 128).masks
     img = np.concatenate([np.concatenate(list(top), axis=1), np.concatenate(list(bottom), axis=1)], axis=0)
     Image.fromarray((img * 255).astype(np.uint8)).save(path)
+
+
+def _evaluate_images(clips_dir: Path, out: Path, *, seed: int, steps: int | None, weights: Path | None,
+                     refine: str) -> None:
+    """``rdmesh eval --image``: per clip, the posed mesh's silhouette IoU with the clip's first frame."""
+    import numpy as np
+    import torch
+    from PIL import Image
+
+    from model.train.metrics import eucd_per_frame
+    from worker.pipeline import OutputPaths, get_runner
+    from worker.pipeline import animate as run
+    from worker.video import read_frames
+
+    clips = sorted(p for p in clips_dir.iterdir() if (p / "mesh.glb").is_file() and (p / "video.mp4").is_file())
+    if not clips:
+        raise InvalidParameters("no_clips", f"no clip folders (mesh.glb + video.mp4) under {clips_dir}")
+    runner = get_runner("small", "cpu", weights)
+    modes = ["off"] + ([refine] if refine != "off" else [])
+    rows = []
+    for clip in clips:
+        d = out / clip.name
+        d.mkdir(parents=True, exist_ok=True)
+        png = d / "image.png"
+        Image.fromarray(read_frames(clip / "video.mp4", num_frames=1).rgb[0]).save(png)
+        row: dict[str, Any] = {"clip": clip.name}
+        for mode in modes:
+            res = run(clip / "mesh.glb", png, _params(seed=seed, steps=steps, refine=mode, preview=False),
+                      OutputPaths.in_dir(d / f"refine_{mode}"), runner=runner)
+            rep = res.report
+            key = "model" if mode == "off" else f"refine_{mode}"
+            row[f"{key}_iou"] = rep["silhouette_iou"]["mean"]
+            row[f"{key}_seconds"] = sum(v for k, v in rep["timings_s"].items() if "." not in k)
+            row["input_pose_iou"] = rep["retarget"]["silhouette_iou_input_pose"]
+            if (clip / "gt.npz").is_file():  # pose error against the frame's ground truth (EucD of frame 1)
+                gt = np.load(clip / "gt.npz")
+                t = [torch.as_tensor(np.asarray(x, dtype=np.float64))[None]
+                     for x in (res.posed[None], gt["seq"][:1], gt["rest"])]
+                row[f"{key}_eucd"] = float(eucd_per_frame(*t)[0, 0])
+                row["static_eucd"] = float(eucd_per_frame(t[2][:, None], t[1], t[2])[0, 0])
+        rows.append(row)
+        line = f"{clip.name}: posed-mesh IoU model {row['model_iou']:.3f}"
+        if refine != "off":
+            line += f", model+refine({refine}) {row[f'refine_{refine}_iou']:.3f}"
+        typer.echo(line + f" (input pose {row['input_pose_iou']:.3f})")
+    keys = [k for k in rows[0] if k != "clip"]
+    mean = {k: float(np.mean([r[k] for r in rows if k in r])) for k in keys}
+    lines = ["| clip | " + " | ".join(keys) + " |", "|" + " --- |" * (len(keys) + 1)]
+    for r in [*rows, {"clip": "**mean**", **mean}]:
+        lines.append(f"| {r['clip']} | " + " | ".join(f"{r[k]:.4f}" if k in r else "" for k in keys) + " |")
+    (out / "image.md").write_text("\n".join(lines) + "\n")
+    (out / "image.json").write_text(json.dumps({"clips": rows, "mean": mean}, indent=2))
+    typer.echo(f"wrote {out / 'image.md'} and {out / 'image.json'}")
