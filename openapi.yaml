@@ -15,6 +15,15 @@ paths:
         parameters; the job is queued.
 
 
+        ``video`` may also be a still image (PNG, JPEG, WebP): pose retargeting, whose
+        results add
+
+        ``posed.glb``. A video longer than the model''s window is animated in chained
+        windows
+
+        (``inputs.video.windows`` says how many; ``progress.window`` which one runs).
+
+
         Parameters come as a ``params`` JSON object and/or one form field per parameter.
         The upload is
 
@@ -106,8 +115,8 @@ paths:
                 video:
                   type: string
                   format: binary
-                  description: 'The motion: MP4/MOV, WebM/MKV or GIF (sniffed, not
-                    by name).'
+                  description: 'The motion: MP4/MOV, WebM/MKV or GIF; or a still image
+                    (PNG, JPEG, WebP) to pose the mesh like (sniffed, not by name).'
                 params:
                   type: string
                   description: AnimateParams as a JSON object (alternative to the
@@ -145,8 +154,37 @@ paths:
                   exclusiveMinimum: 0.0
                   maximum: 3600.0
                   type: number
-                  description: 'Resample this many seconds into the model''s T frames
-                    (default: first T).'
+                  description: 'Resample this many seconds into the model''s T frames:
+                    one window (default: every frame).'
+                windows:
+                  default: auto
+                  description: 'auto: every frame from start at the video''s own rate,
+                    in chained windows of T frames when there are more than T; single:
+                    one window, the first T frames (or span resampled into T).'
+                  enum:
+                  - auto
+                  - single
+                  type: string
+                overlap:
+                  default: 16
+                  description: Frames shared by consecutive windows, cross-faded (at
+                    most T/2).
+                  maximum: 128
+                  minimum: 1
+                  type: integer
+                max_frames:
+                  maximum: 3600
+                  minimum: 1
+                  type: integer
+                  description: 'Animate at most this many video frames (default: all;
+                    not with span).'
+                transition:
+                  default: 1.0
+                  description: 'Image input (pose retargeting): seconds the animation
+                    takes from the mesh''s pose to the image''s.'
+                  maximum: 10.0
+                  minimum: 0.0
+                  type: number
                 segmentation:
                   default: auto
                   description: How the subject is separated from the background.
@@ -332,6 +370,90 @@ paths:
       description: The animated mesh (morph targets keyed at the video's frame times);
         409 before the job succeeded.
       operationId: animation_jobs__job_id__animation_glb_get
+      security:
+      - APIKeyHeader: []
+      - {}
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          pattern: ^[A-Za-z0-9_-]{1,64}$
+          description: The job id from POST /animate.
+          title: Job Id
+        description: The job id from POST /animate.
+      responses:
+        '200':
+          description: The file (Range requests answered with 206)
+          content:
+            model/gltf-binary:
+              schema:
+                type: string
+                format: binary
+        '206':
+          description: Part of the file
+          content:
+            model/gltf-binary:
+              schema:
+                type: string
+                format: binary
+        '400':
+          description: Malformed request
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '401':
+          description: Missing or wrong API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Not found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: Not finished
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '410':
+          description: Expired
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '416':
+          description: Range not satisfiable
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: Invalid input
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Queue unavailable or full (see Retry-After)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /jobs/{job_id}/posed.glb:
+    get:
+      tags:
+      - jobs
+      summary: Download the posed GLB (image inputs)
+      description: The mesh in the image's pose, static; 404 (``output_not_found``)
+        for a job whose input was a video.
+      operationId: posed_jobs__job_id__posed_glb_get
       security:
       - APIKeyHeader: []
       - {}
@@ -672,8 +794,43 @@ components:
             exclusiveMinimum: 0.0
           - type: 'null'
           title: Span
-          description: 'Resample this many seconds into the model''s T frames (default:
-            first T).'
+          description: 'Resample this many seconds into the model''s T frames: one
+            window (default: every frame).'
+        windows:
+          type: string
+          enum:
+          - auto
+          - single
+          title: Windows
+          description: 'auto: every frame from start at the video''s own rate, in
+            chained windows of T frames when there are more than T; single: one window,
+            the first T frames (or span resampled into T).'
+          default: auto
+        overlap:
+          type: integer
+          maximum: 128.0
+          minimum: 1.0
+          title: Overlap
+          description: Frames shared by consecutive windows, cross-faded (at most
+            T/2).
+          default: 16
+        max_frames:
+          anyOf:
+          - type: integer
+            maximum: 3600.0
+            minimum: 1.0
+          - type: 'null'
+          title: Max Frames
+          description: 'Animate at most this many video frames (default: all; not
+            with span).'
+        transition:
+          type: number
+          maximum: 10.0
+          minimum: 0.0
+          title: Transition
+          description: 'Image input (pose retargeting): seconds the animation takes
+            from the mesh''s pose to the image''s.'
+          default: 1.0
         segmentation:
           type: string
           enum:
@@ -939,6 +1096,12 @@ components:
           type: string
           title: Animation
           description: URL of the animated GLB.
+        posed:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Posed
+          description: URL of the static posed GLB (image inputs; else null).
         preview:
           anyOf:
           - type: string
@@ -966,6 +1129,20 @@ components:
           maximum: 1.0
           minimum: 0.0
           title: Fraction
+        window:
+          anyOf:
+          - type: integer
+            minimum: 1.0
+          - type: 'null'
+          title: Window
+          description: The window running (1-based), once the job has started.
+        windows:
+          anyOf:
+          - type: integer
+            minimum: 1.0
+          - type: 'null'
+          title: Windows
+          description: Windows of the job (chained windows of a long video).
         updated_at:
           anyOf:
           - type: string

@@ -227,9 +227,12 @@ class JobService:
             return {**base, **self._from_status_doc(status_doc, manifest)}
         meta = job.meta or {}
         status = _map_status(rq_status, meta)
+        planned = (manifest.get("inputs", {}).get("video") or {}).get("windows")
         progress = meta.get("progress") or {"stage": "queued", "fraction": 0.0, "updated_at": None}
+        progress = {"windows": planned, **progress}
         if status == "queued":
-            progress = {"stage": "queued", "fraction": 0.0, "updated_at": progress.get("updated_at")}
+            progress = {"stage": "queued", "fraction": 0.0, "updated_at": progress.get("updated_at"),
+                        "windows": planned}
             try:
                 pos = job.get_position()
             except Exception:  # noqa: BLE001 - scheduled for retry: not in the list
@@ -285,6 +288,8 @@ class JobService:
                 "stage": "done" if status == "succeeded" else "stopped",
                 "fraction": 1.0 if status == "succeeded" else 0.0,
                 "updated_at": doc.get("completed_at"),
+                "windows": (doc.get("metrics") or {}).get("windows")
+                or (manifest.get("inputs", {}).get("video") or {}).get("windows"),
             },
             "completed_at": doc.get("completed_at"),
             "expires_at": doc.get("expires_at"),
@@ -297,6 +302,7 @@ class JobService:
         names = names or []
         return {
             "animation": f"/jobs/{job_id}/animation.glb",
+            "posed": f"/jobs/{job_id}/posed.glb" if "posed.glb" in names else None,
             "preview": f"/jobs/{job_id}/preview.mp4" if "preview.mp4" in names else None,
             "report": f"/jobs/{job_id}/report.json",
         }

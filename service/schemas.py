@@ -17,6 +17,8 @@ class Progress(BaseModel):
 
     stage: str = Field(description="queued, a pipeline stage (load_mesh … report), or done.")
     fraction: float = Field(ge=0.0, le=1.0)
+    window: int | None = Field(None, ge=1, description="The window running (1-based), once the job has started.")
+    windows: int | None = Field(None, ge=1, description="Windows of the job (chained windows of a long video).")
     updated_at: str | None = None
 
 
@@ -34,6 +36,7 @@ class Outputs(BaseModel):
     """Where the results are (present once the job succeeded)."""
 
     animation: str = Field(description="URL of the animated GLB.")
+    posed: str | None = Field(None, description="URL of the static posed GLB (image inputs; else null).")
     preview: str | None = Field(None, description="URL of the preview MP4 (null when not rendered).")
     report: str = Field(description="URL of the JSON report.")
 
@@ -129,7 +132,8 @@ def multipart_request_body() -> dict[str, Any]:
                         "video": {
                             "type": "string",
                             "format": "binary",
-                            "description": "The motion: MP4/MOV, WebM/MKV or GIF (sniffed, not by name).",
+                            "description": "The motion: MP4/MOV, WebM/MKV or GIF; or a still image (PNG, "
+                            "JPEG, WebP) to pose the mesh like (sniffed, not by name).",
                         },
                         "params": {
                             "type": "string",

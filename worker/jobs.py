@@ -194,6 +194,7 @@ class ProgressReporter:
         self.last_write = 0.0
         self.last_stage: str | None = None
         self.fractions: list[float] = []
+        self.window_of: tuple[int, int] | None = None  # (window, windows) of a chained-window job
 
     def canceled(self) -> bool:
         try:
@@ -231,9 +232,15 @@ class ProgressReporter:
             self.last_write = now
         self.last_stage = stage
 
+    def window(self, k: int, total: int) -> None:
+        """The pipeline's ``on_window(k, total)``: shown in ``progress`` from the next write on."""
+        self.window_of = (k, total)
+
     def write(self, stage: str, fraction: float) -> None:
         self.fractions.append(fraction)
         self.job.meta["progress"] = {"stage": stage, "fraction": fraction, "updated_at": iso(utcnow())}
+        if self.window_of is not None:
+            self.job.meta["progress"].update(window=self.window_of[0], windows=self.window_of[1])
         try:
             self.job.save_meta()
         except Exception as exc:  # noqa: BLE001 - best effort
@@ -296,7 +303,8 @@ def animate_job(job_id: str) -> dict[str, Any]:
         work = storage.fresh_work_dir(job_id, f"attempt-{attempt}-{uuid.uuid4().hex[:8]}")
         t_pipe = time.perf_counter()
         result = pipeline.animate(
-            mesh, video, params, pipeline.OutputPaths.in_dir(work), progress=reporter, runner=runner
+            mesh, video, params, pipeline.OutputPaths.in_dir(work), progress=reporter, runner=runner,
+            on_window=reporter.window,
         )
         compute_s = time.perf_counter() - t_pipe
         if reporter.canceled():
@@ -316,9 +324,11 @@ def animate_job(job_id: str) -> dict[str, Any]:
         "job_overhead_s": round(time.perf_counter() - t_start - compute_s, 4),
         "stages_s": stages,
         "silhouette_iou": result.report.get("silhouette_iou", {}).get("mean"),
+        "windows": len(result.report.get("windows") or []) or 1,
     }
     job.meta.update({"outcome": "succeeded", "outputs": published, "metrics": metrics, "error": None})
-    job.meta["progress"] = {"stage": "done", "fraction": 1.0, "updated_at": iso(completed)}
+    job.meta["progress"] = {"stage": "done", "fraction": 1.0, "updated_at": iso(completed),
+                            "window": metrics["windows"], "windows": metrics["windows"]}
     job.save_meta()
     storage.write_status(
         job_id, status_record("succeeded", completed, settings, outputs=published, metrics=metrics)

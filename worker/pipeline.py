@@ -320,16 +320,16 @@ def model_config(params: AnimateParams, runner: Any) -> tuple[Any, Any]:
     return runner, (runner.cfg if runner is not None else preset(params.preset))
 
 
-def plan_frames(video_path: str | Path, params: AnimateParams, T: int) -> int | None:
+def plan_frames(video_path: str | Path, params: AnimateParams, T: int, limits: Any = None) -> int | None:
     """Frames the job animates in chained windows, or None for one window (``windows=single``, ``span``,
-    or no more than T frames from ``start``)."""
+    or no more than T frames from ``start``); ``limits``: :class:`worker.video.VideoLimits`."""
     if params.windows == "single" or params.span is not None:
         return None
     if not 1 <= params.overlap <= T // 2:
         raise InvalidParameters("overlap", f"overlap must be in [1, {T // 2}] for the model's {T}-frame window")
     from worker.video_stream import count_frames
 
-    n = count_frames(video_path, start_s=params.start)
+    n = count_frames(video_path, start_s=params.start, limits=limits)
     if params.max_frames is not None:
         n = min(n, params.max_frames)
     return n if n > T else None

@@ -3,9 +3,9 @@
 Layout (DESIGN.md §6)::
 
     <root>/jobs/<id>/job.json        the job's manifest, written once by the API before it is queued
-    <root>/jobs/<id>/input/          mesh.glb|mesh.gltf and video.mp4|video.mkv|video.gif (sniffed names)
+    <root>/jobs/<id>/input/          mesh.glb|mesh.gltf and video.mp4|.mkv|.gif|.png|.jpg|.webp (sniffed names)
     <root>/jobs/<id>/work/<attempt>/ what one attempt writes while it runs (never served)
-    <root>/jobs/<id>/output/         animation.glb, preview.mp4, report.json, moved in by rename
+    <root>/jobs/<id>/output/         animation.glb, posed.glb (images), preview.mp4, report.json, moved in by rename
     <root>/jobs/<id>/status.json     the terminal state, written by the worker (a durable copy of Redis)
     <root>/uploads/<token>/          uploads being received, renamed to ``jobs/<id>/input`` when accepted
 
@@ -33,10 +33,13 @@ from typing import Any, Protocol
 
 #: Job ids: RQ's own charset, bounded, and never a path component like ``..``.
 JOB_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-#: Output files a job publishes, by the name used in URLs.
-OUTPUT_FILES = ("animation.glb", "preview.mp4", "report.json")
+#: Output files a job publishes, by the name used in URLs (``posed.glb``: image inputs only).
+OUTPUT_FILES = ("animation.glb", "posed.glb", "preview.mp4", "report.json")
+#: What a job with a video input publishes (with its preview).
+VIDEO_OUTPUTS = ("animation.glb", "preview.mp4", "report.json")
 MEDIA_TYPES = {
     "animation.glb": "model/gltf-binary",
+    "posed.glb": "model/gltf-binary",
     "preview.mp4": "video/mp4",
     "report.json": "application/json",
 }

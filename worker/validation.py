@@ -8,8 +8,11 @@ time is killed and replaced; the request gets a typed error.
 The checks are the worker's own, so an accepted upload never fails later for a reason found here:
 :func:`worker.meshio.load_mesh` with the vertex and byte limits (structure, accessor bounds,
 triangles, finite positions, welding), :func:`worker.video.probe_video` with the video limits, and
-the decode of the frames the job will use (at most T, from ``start``/``span``) at a reduced size,
-which is what catches a stream that only breaks after its first frame.
+the decode of the frames of the job's first window (at most T, from ``start``/``span``) at a reduced
+size, which is what catches a stream that only breaks after its first frame; a longer video's frames
+are counted from its packets (no decoding) to plan its windows. A still image (PNG, JPEG, WebP) is
+decoded and segmented as the job will (one frame is cheap), so an image without a subject is refused
+here.
 
 Request: ``{"mesh": path, "video": path, "params": {...AnimateParams}, "limits": {...}}``.
 Answer: ``{"ok": true, "mesh": {...}, "video": {...}}`` or
@@ -44,10 +47,15 @@ class UploadLimits:
 
 def validate(mesh_path: str, video_path: str, params: dict[str, Any], limits: UploadLimits) -> dict[str, Any]:
     """Check a mesh and a video for a job with ``params``; return what the job resource shows of them."""
+    import numpy as np
+
     from model.config import preset as model_preset
+    from worker.media import probe_media
     from worker.meshio import load_mesh
     from worker.params import AnimateParams
-    from worker.video import VideoLimits, probe_video, read_frames
+    from worker.pipeline import plan_frames
+    from worker.video import VideoLimits, read_frames
+    from worker.windows import window_count
 
     p = AnimateParams(**params)
     mesh = load_mesh(mesh_path, max_vertices=limits.max_vertices, max_file_bytes=limits.max_mesh_bytes)
@@ -57,19 +65,34 @@ def validate(mesh_path: str, video_path: str, params: dict[str, Any], limits: Up
         max_pixels=limits.max_video_pixels,
         max_side=limits.max_video_side,
     )
-    info = probe_video(video_path, vlimits)
+    media = probe_media(video_path, vlimits)
+    mesh_info = {
+        "format": "glb" if mesh.document.is_glb else "gltf",
+        "vertices": int(mesh.n_vertices),
+        "welded_vertices": int(mesh.n_welded),
+        "faces": int(mesh.faces.shape[0]),
+    }
+    if media.kind == "image":
+        from worker.image import read_image, segment_image
+
+        im = media.image
+        segment_image(read_image(video_path, vlimits), p.segmentation, chroma_rgb=p.chroma)
+        return {"mesh": mesh_info, "video": {
+            "kind": "image", "container": im.format, "codec": im.format, "width": int(im.width),
+            "height": int(im.height), "fps": 0.0, "duration_s": None, "has_alpha": bool(im.has_alpha),
+            "frames_used": 1, "windows": 1,
+        }}
+    info = media.video
     T = model_preset(p.preset).T
+    num = T if p.span is not None or p.max_frames is None else min(T, p.max_frames)
     clip = read_frames(
-        video_path, num_frames=T, start_s=p.start, span_s=p.span, limits=vlimits, max_output_side=PROBE_SIDE
+        video_path, num_frames=num, start_s=p.start, span_s=p.span, limits=vlimits, max_output_side=PROBE_SIDE
     )
+    n_chain = plan_frames(video_path, p, T, vlimits)
     return {
-        "mesh": {
-            "format": "glb" if mesh.document.is_glb else "gltf",
-            "vertices": int(mesh.n_vertices),
-            "welded_vertices": int(mesh.n_welded),
-            "faces": int(mesh.faces.shape[0]),
-        },
+        "mesh": mesh_info,
         "video": {
+            "kind": "video",
             "container": info.container,
             "codec": info.codec,
             "width": int(info.width),
@@ -77,7 +100,8 @@ def validate(mesh_path: str, video_path: str, params: dict[str, Any], limits: Up
             "fps": float(info.fps),
             "duration_s": None if info.duration_s is None else float(info.duration_s),
             "has_alpha": bool(info.has_alpha),
-            "frames_used": int(len(clip.times)),
+            "frames_used": int(n_chain or len(np.unique(clip.indices))),
+            "windows": 1 if n_chain is None else window_count(n_chain, T, p.overlap),
         },
     }
 

@@ -18,7 +18,7 @@ from worker.gltf import sniff_gltf
 from worker.params import AnimateParams
 
 router = APIRouter(tags=["jobs"])
-VIDEO_EXT = {"mov": "mp4", "matroska": "mkv", "gif": "gif"}
+VIDEO_EXT = {"mov": "mp4", "matroska": "mkv", "gif": "gif", "png": "png", "jpeg": "jpg", "webp": "webp"}
 
 
 def parse_params(fields: dict[str, str]) -> AnimateParams:
@@ -117,6 +117,10 @@ async def animate(
     ] = None,
 ) -> JSONResponse:
     """Upload a mesh (``mesh``) and a video (``video``) with optional parameters; the job is queued.
+
+    ``video`` may also be a still image (PNG, JPEG, WebP): pose retargeting, whose results add
+    ``posed.glb``. A video longer than the model's window is animated in chained windows
+    (``inputs.video.windows`` says how many; ``progress.window`` which one runs).
 
     Parameters come as a ``params`` JSON object and/or one form field per parameter. The upload is
     refused before anything is queued when it is too big (413), not a format we read (415) or

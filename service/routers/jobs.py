@@ -111,6 +111,17 @@ async def animation(request: Request, job_id: JobId, owner: Annotated[str, Depen
 
 
 @router.get(
+    "/jobs/{job_id}/posed.glb",
+    summary="Download the posed GLB (image inputs)",
+    response_class=FileResponse,
+    responses=_file_responses(MEDIA_TYPES["posed.glb"]),
+)
+async def posed(request: Request, job_id: JobId, owner: Annotated[str, Depends(caller)]) -> FileResponse:
+    """The mesh in the image's pose, static; 404 (``output_not_found``) for a job whose input was a video."""
+    return await run_in_threadpool(_download, request, job_id, "posed.glb", owner)
+
+
+@router.get(
     "/jobs/{job_id}/preview.mp4",
     summary="Download the preview video",
     response_class=FileResponse,

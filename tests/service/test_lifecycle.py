@@ -19,7 +19,7 @@ import pytest
 
 from tests.service.stack import Api, Stack, fault_tolerant_stack, wait_until
 from worker.pipeline import STAGES
-from worker.storage import OUTPUT_FILES
+from worker.storage import VIDEO_OUTPUTS
 
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLE = REPO / "examples" / "robot_dance"
@@ -176,7 +176,7 @@ def test_sigterm_mid_job_finishes_the_job_then_exits_0(
     assert fractions == sorted(fractions), "progress went backwards"
     assert [STAGE_ORDER.index(s) for s in stages] == sorted(STAGE_ORDER.index(s) for s in stages)
     assert len(set(stages)) >= 4, set(stages)
-    _ok_outputs(stack, jid, OUTPUT_FILES)
+    _ok_outputs(stack, jid, VIDEO_OUTPUTS)
 
 
 def test_cancel_a_running_job_frees_the_worker(
@@ -224,7 +224,7 @@ def test_kill9_worker_mid_job_is_retried_on_another_and_succeeds(
     assert detected < HEARTBEAT_TTL_S + 10
     assert job["status"] == "succeeded" and job["metrics"]["attempts"] == 2, job
     assert stack.rq_job(jid).meta["errors"][0]["code"] == "worker_lost"
-    _ok_outputs(stack, jid, OUTPUT_FILES)  # exactly one set of results, no debris of the killed attempt
+    _ok_outputs(stack, jid, VIDEO_OUTPUTS)  # exactly one set of results, no debris of the killed attempt
 
 
 def test_kill9_without_retries_ends_failed_worker_lost(

@@ -264,6 +264,7 @@ def test_bad_input_corpus_is_refused_and_never_reaches_the_queue(
             files={"mesh": ("m.glb", mesh.read_bytes()), "video": (name, (BAD / name).read_bytes())},
         )
         body = r.json()
+        exp = exp.get("as_input", exp)  # a PNG is a still image to the service
         assert (body["code"], body["reason"]) == (exp["code"], exp["reason"]), (name, body)
         assert 400 <= r.status_code < 500
         seen += 1
