@@ -45,6 +45,9 @@ def build_proxy(vertices: np.ndarray, faces: np.ndarray, budget: int) -> Proxy:
         pv, pf = _drop_unused(pv.astype(np.float64), pf.astype(np.int64))
         if pv.shape[0] <= budget:
             break
+        # Meshes of many small parts keep more vertices per face than a closed surface (measured: a
+        # 63-part robot, 1,820 -> 669 vertices at 1,080 faces), so aim the next pass lower in proportion.
+        target = min(target, int(pf.shape[0] * 0.95 * budget / pv.shape[0]))
     else:
         raise ValueError(f"could not decimate {vertices.shape[0]} vertices to {budget}")
     tri, bary = closest_triangles(vertices, pv, pf)

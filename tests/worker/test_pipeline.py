@@ -148,3 +148,18 @@ def test_bad_inputs_fail_before_the_model_loads(kind: str, tmp_path) -> None:
         with pytest.raises(RDMeshError) as info:
             animate(mesh, video, AnimateParams(), tmp_path / "x.glb", runner=None)
         assert (info.value.code, info.value.reason) == (expected["code"], expected["reason"]), name
+
+
+def test_proxy_of_a_many_part_mesh_meets_a_small_budget() -> None:
+    """Many small parts keep more vertices per face than one closed surface: the proxy still fits."""
+    import trimesh
+
+    from worker.proxy import build_proxy
+
+    parts = [trimesh.creation.icosphere(subdivisions=2, radius=0.1).apply_translation((i % 8 * 0.3, i // 8 * 0.3, 0))
+             for i in range(40)]
+    mesh = trimesh.util.concatenate(parts)  # 40 spheres: 6,480 vertices, 12,800 faces
+    proxy = build_proxy(np.asarray(mesh.vertices), np.asarray(mesh.faces), 600)
+    assert proxy.vertices.shape[0] <= 600
+    moved = proxy.transfer(proxy.vertices[None] + 1.0, np.asarray(mesh.vertices))
+    assert np.allclose(moved, np.asarray(mesh.vertices)[None] + 1.0)  # a translation is carried exactly
