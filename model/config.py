@@ -42,6 +42,7 @@ class VAEConfig:
     neighbour_mode: NeighbourMode = "dense"  # dense (B,N,N) hop matrix, or sparse neighbour lists
     neighbour_chunk: int = 2048  # query rows per chunk of the sparse neighbour attention
     fps_random_start: bool = True  # replace FPS indices <= 0 by random vertices, as released
+    traj_freqs: int = 10  # octaves of the trajectory embedding's NeRF features (the release: 10)
 
     @property
     def output_dim(self) -> int:
@@ -197,7 +198,7 @@ def small() -> ModelConfig:
             enc_depth=3,
             dec_depth=3,
             dim=96,
-            latent_dim=16,
+            latent_dim=32,
             latent_dim_x1=8,
             T=64,
             num_traj=256,
@@ -208,13 +209,14 @@ def small() -> ModelConfig:
             neighbour_mode="sparse",
             neighbour_chunk=2048,
             fps_random_start=False,
+            traj_freqs=0,
         ),
         dit=DiTConfig(
             width=192,
             layers=6,
             heads=6,
-            input_channels=40,
-            output_channels=40,
+            input_channels=72,
+            output_channels=72,
             dit_layers=1,
             video_dim=256,
         ),

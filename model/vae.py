@@ -82,7 +82,7 @@ class RDMeshVAE(nn.Module):
         d, L, L1 = cfg.dim, cfg.latent_dim, cfg.latent_dim_x1
         self.point_embed = PointEmbed(d)
         self.jump_embed = PointEmbed(d)
-        self.traj_embed = TrajEmbed(cfg.T, d)
+        self.traj_embed = TrajEmbed(cfg.T, d, cfg.traj_freqs)
         self.neighbor_layers = nn.ModuleList([NeighbourAttention(d) for _ in range(cfg.n_layers)])
         self.enc_blocks = nn.ModuleList([TriflowBlock(d, 1, d) for _ in range(cfg.enc_depth)])
         self.mean_fc_x0 = nn.Linear(d, L)
