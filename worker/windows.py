@@ -112,7 +112,9 @@ def seam_velocity(seq: np.ndarray, windows: list[Window]) -> tuple[float, list[d
     per vertex for every ``t`` in ``a-1 .. b`` (every velocity change the blend can cause); the seam
     reports its largest mean over vertices (``jump``) and, over the vertices' 95th percentile
     (``jump_p95``), each divided by the mean ``|v_t|`` inside the two windows that meet there
-    (``ratio``, ``ratio_p95``; ``reference``) and by the mean over all windows (``ratio_global``).
+    (``ratio``, ``ratio_p95``; ``reference``) and by the mean over all windows (``ratio_global``);
+    ``ratio_inside`` is the largest such jump on the two windows' own frames, away from shared frames,
+    over the same reference: the model's motion without a seam.
 
     Returns ``(mean |v| inside all windows, [one dict per seam])``.
     """
@@ -143,7 +145,15 @@ def seam_velocity(seq: np.ndarray, windows: list[Window]) -> tuple[float, list[d
         worst95 = float(np.percentile(jump, 95, axis=1).max())
         local = mean_speed(windows[k - 1].start, min(n - 1, w.stop))
         local = max(local, 1e-30)
+        # The same statistic on the two windows' own frames, away from any shared frame: what the model's
+        # motion does without a seam (a jittery motion changes its velocity every frame).
+        own = [t for t in range(max(1, windows[k - 1].start), min(n - 1, w.stop)) if inside[t] and inside[t - 1]]
+        inside_jump = 0.0
+        for i in range(0, len(own), _CHUNK):
+            ts = np.asarray(own[i : i + _CHUNK])
+            xs = [np.asarray(seq[ts + d], dtype=np.float64) for d in (-1, 0, 1)]
+            inside_jump = max(inside_jump, float(np.linalg.norm(xs[2] - 2 * xs[1] + xs[0], axis=-1).mean(axis=1).max()))
         seams.append({"start": int(a), "stop": int(b), "jump": worst, "jump_p95": worst95, "reference": local,
                       "ratio": worst / local, "ratio_p95": worst95 / local,
-                      "ratio_global": worst / max(reference, 1e-30)})
+                      "ratio_global": worst / max(reference, 1e-30), "ratio_inside": inside_jump / local})
     return reference, seams

@@ -99,7 +99,9 @@ def test_seams_do_not_jump_more_than_the_windows_move(chained) -> None:
         local = speed[lo:hi][inside[lo:hi]].mean()
         ratio = jump / local
         lines.append(f"seam {k} (frames {a}-{b - 1}): jump {jump:.4f}, mean velocity {local:.4f}, ratio {ratio:.2f}"
-                     f" (report {rep['seams'][k - 1]['ratio']:.2f}, p95 {rep['seams'][k - 1]['ratio_p95']:.2f})")
+                     f" (report {rep['seams'][k - 1]['ratio']:.2f}, p95 {rep['seams'][k - 1]['ratio_p95']:.2f};"
+                     f" largest jump inside these windows, away from the seam: "
+                     f"{rep['seams'][k - 1]['ratio_inside']:.2f})")
         assert ratio == pytest.approx(rep["seams"][k - 1]["ratio"], rel=0.05)  # exported = stitched motion
     print("\n" + "\n".join(lines))
     print("jump offsets of the windows (relative to the mesh size):",
