@@ -166,12 +166,11 @@ paths:
                   - single
                   type: string
                 overlap:
-                  default: 16
-                  description: Frames shared by consecutive windows, cross-faded (at
-                    most T/2).
                   maximum: 128
                   minimum: 1
                   type: integer
+                  description: 'Frames shared by consecutive windows, cross-faded
+                    (at most T/2; default T/4: 16 for T = 64).'
                 max_frames:
                   maximum: 3600
                   minimum: 1
@@ -807,13 +806,14 @@ components:
             the first T frames (or span resampled into T).'
           default: auto
         overlap:
-          type: integer
-          maximum: 128.0
-          minimum: 1.0
+          anyOf:
+          - type: integer
+            maximum: 128.0
+            minimum: 1.0
+          - type: 'null'
           title: Overlap
-          description: Frames shared by consecutive windows, cross-faded (at most
-            T/2).
-          default: 16
+          description: 'Frames shared by consecutive windows, cross-faded (at most
+            T/2; default T/4: 16 for T = 64).'
         max_frames:
           anyOf:
           - type: integer

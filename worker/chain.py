@@ -47,6 +47,7 @@ from worker.pipeline import (
     _silhouette_iou,
     base_report,
     output_report,
+    overlap_of,
     relative_jump,
     run_window,
     write_report,
@@ -85,7 +86,7 @@ def animate_chained(
     from worker.video_stream import iter_windows
 
     T, S = cfg.T, cfg.image_size
-    plan = plan_windows(n, T, params.overlap)
+    plan = plan_windows(n, T, overlap_of(params, T))
     L = len(plan)
     part = 1.0 / L
     stitch: Stitcher | None = None

@@ -75,7 +75,9 @@ def animate(
     windows: Annotated[
         str, typer.Option(help="auto (every frame, chained windows past T) or single (the first T frames).")
     ] = "auto",
-    overlap: Annotated[int, typer.Option(help="Frames shared by consecutive windows (cross-faded).")] = 16,
+    overlap: Annotated[
+        int | None, typer.Option(help="Frames shared by consecutive windows, cross-faded (default T/4: 16).")
+    ] = None,
     max_frames: Annotated[int | None, typer.Option(help="Animate at most this many video frames.")] = None,
     transition: Annotated[
         float, typer.Option(help="Image input: seconds from the mesh's pose to the image's pose.")
@@ -141,7 +143,8 @@ def animate(
         typer.echo(f"  mean silhouette IoU {rep['silhouette_iou']['mean']:.3f}, {total:.2f} s")
     if rep.get("windows"):
         ratios = ", ".join(f"{s['ratio']:.2f}" for s in rep["seams"])
-        typer.echo(f"  {len(rep['windows'])} windows of {rep['model']['T']} frames, overlap {params.overlap}; "
+        typer.echo(f"  {len(rep['windows'])} windows of {rep['model']['T']} frames, "
+                   f"overlap {rep['windows'][1]['overlap']}; "
                    f"seam velocity jump / mean velocity: {ratios}")
     if rep.get("refine") and "per_window" not in rep["refine"]:
         r = rep["refine"]

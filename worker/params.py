@@ -30,8 +30,11 @@ class AnimateParams(BaseModel):
         description="auto: every frame from start at the video's own rate, in chained windows of T frames when "
         "there are more than T; single: one window, the first T frames (or span resampled into T).",
     )
-    overlap: int = Field(
-        16, ge=1, le=128, description="Frames shared by consecutive windows, cross-faded (at most T/2)."
+    overlap: int | None = Field(
+        None,
+        ge=1,
+        le=128,
+        description="Frames shared by consecutive windows, cross-faded (at most T/2; default T/4: 16 for T = 64).",
     )
     max_frames: int | None = Field(
         None, ge=1, le=3600, description="Animate at most this many video frames (default: all; not with span)."

@@ -320,12 +320,17 @@ def model_config(params: AnimateParams, runner: Any) -> tuple[Any, Any]:
     return runner, (runner.cfg if runner is not None else preset(params.preset))
 
 
+def overlap_of(params: AnimateParams, T: int) -> int:
+    """The overlap of consecutive windows: ``params.overlap``, else T / 4 (16 for T = 64)."""
+    return params.overlap if params.overlap is not None else max(1, T // 4)
+
+
 def plan_frames(video_path: str | Path, params: AnimateParams, T: int, limits: Any = None) -> int | None:
     """Frames the job animates in chained windows, or None for one window (``windows=single``, ``span``,
     or no more than T frames from ``start``); ``limits``: :class:`worker.video.VideoLimits`."""
     if params.windows == "single" or params.span is not None:
         return None
-    if not 1 <= params.overlap <= T // 2:
+    if params.overlap is not None and not 1 <= params.overlap <= T // 2:
         raise InvalidParameters("overlap", f"overlap must be in [1, {T // 2}] for the model's {T}-frame window")
     from worker.video_stream import count_frames
 

@@ -53,7 +53,7 @@ def validate(mesh_path: str, video_path: str, params: dict[str, Any], limits: Up
     from worker.media import probe_media
     from worker.meshio import load_mesh
     from worker.params import AnimateParams
-    from worker.pipeline import plan_frames
+    from worker.pipeline import overlap_of, plan_frames
     from worker.video import VideoLimits, read_frames
     from worker.windows import window_count
 
@@ -101,7 +101,7 @@ def validate(mesh_path: str, video_path: str, params: dict[str, Any], limits: Up
             "duration_s": None if info.duration_s is None else float(info.duration_s),
             "has_alpha": bool(info.has_alpha),
             "frames_used": int(n_chain or len(np.unique(clip.indices))),
-            "windows": 1 if n_chain is None else window_count(n_chain, T, p.overlap),
+            "windows": 1 if n_chain is None else window_count(n_chain, T, overlap_of(p, T)),
         },
     }
 

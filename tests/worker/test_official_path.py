@@ -136,7 +136,7 @@ def test_cli_animate_preset_official_writes_a_valid_glb(settings, gltf_validator
     out = tmp_path / "ball.glb"
     result = CliRunner().invoke(
         app, ["animate", str(settings["mesh"]), str(VIDEO), "-o", str(out), "--preset", "official", "--steps", "4",
-              "--no-progress"]
+              "--no-progress", "--windows", "single"]
     )
     assert result.exit_code == 0, result.output
     report = json.loads(out.with_name("ball_report.json").read_text())
@@ -150,6 +150,16 @@ def test_cli_animate_preset_official_writes_a_valid_glb(settings, gltf_validator
 
     mesh = load_mesh(out)
     assert mesh.n_vertices == 162
+    # The video is longer than the checkpoint's 8 frames: by default, chained windows (overlap T/4 = 2).
+    chained = tmp_path / "chained.glb"
+    result = CliRunner().invoke(
+        app, ["animate", str(settings["mesh"]), str(VIDEO), "-o", str(chained), "--preset", "official", "--steps", "4",
+              "--no-progress", "--no-preview", "--max-frames", "20"]
+    )
+    assert result.exit_code == 0, result.output
+    report = json.loads(chained.with_name("chained_report.json").read_text())
+    assert report["output"]["frames"] == 20
+    assert [(w["start_frame"], w["frames"]) for w in report["windows"]] == [(0, 8), (6, 8), (12, 8)]
 
 
 def test_official_frames_are_composited_over_black(settings):
