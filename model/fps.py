@@ -167,11 +167,14 @@ def _fps_one(x: torch.Tensor, k: int, out: np.ndarray, prune: bool | None = None
         _fps_kernel(xt, length, k, out)
         return max(min(k, length) - 1, 0) * length
     r_dim = min(PRUNE_RANK, c_dim - 1)
-    xc = x - x.mean(0)
-    sub = xc[torch.linspace(0, length - 1, min(length, 1024)).long()]  # basis from a subsample: cheap
-    basis = torch.linalg.eigh(sub.T @ sub).eigenvectors[:, -r_dim:]  # (C, r), orthonormal columns
-    proj = xc @ basis  # (length, r)
-    res = (xc - proj @ basis.T).norm(dim=1)  # (length,)
+    # The margins assume float32 arithmetic: a caller's bf16 autocast (the VAE's inference path on
+    # CPUs with bf16 units) must not turn these products into bf16 ones.
+    with torch.autocast("cpu", enabled=False):
+        xc = x - x.mean(0)
+        sub = xc[torch.linspace(0, length - 1, min(length, 1024)).long()]  # basis from a subsample: cheap
+        basis = torch.linalg.eigh(sub.T @ sub).eigenvectors[:, -r_dim:]  # (C, r), orthonormal columns
+        proj = xc @ basis  # (length, r)
+        res = (xc - proj @ basis.T).norm(dim=1)  # (length,)
     rel, abs_tol = _pruning_margins(c_dim, r_dim, float((xc * xc).sum(1).max()))
     return _fps_kernel_pruned(
         xt, np.ascontiguousarray(x.numpy()), np.ascontiguousarray(proj.numpy().T), res.numpy(), length, k, out,

@@ -211,6 +211,15 @@ def test_fps_pruned_kernel_equals_plain_on_embeddings(width):
     assert ref.tolist() == plain.tolist()
 
 
+def test_fps_under_bf16_autocast_is_unchanged():
+    """A caller's bf16 autocast (the VAE's CPU inference path) neither breaks nor changes FPS."""
+    x = _embedded_surface(3000, 96, 96)
+    ref = farthest_point_sampling(x[None], None, 400, prune=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = farthest_point_sampling(x[None], None, 400, prune=True)
+    assert got.tolist() == ref.tolist()
+
+
 def test_fps_pruned_kernel_falls_back_on_unstructured_data():
     """Gaussian noise has no low-dimensional structure: same indices, via the plain loop after 16 steps."""
     from model.fps import _fps_one
