@@ -235,3 +235,17 @@ def test_cli_animate_an_image(tmp_path, frame0) -> None:
     assert (tmp_path / "cli" / "robot_posed.glb").is_file() and out.is_file()
     report = json.loads((tmp_path / "cli" / "robot_report.json").read_text())
     assert report["output"]["frames"] == 13 and report["input"]["video"]["format"] == "png"
+
+
+def test_eval_image_reports_each_clip(tmp_path) -> None:
+    """``rdmesh eval --image`` on a folder of clips (the bundled example): the first frame as the image."""
+    import shutil
+
+    clips = tmp_path / "clips"
+    shutil.copytree(EXAMPLE, clips / "robot_dance")
+    out = tmp_path / "eval"
+    result = CliRunner().invoke(app, ["eval", str(clips), "--image", "--refine", "off", "--steps", "2", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    (row,) = json.loads((out / "image.json").read_text())["clips"]
+    assert row["clip"] == "robot_dance" and 0.0 <= row["model_iou"] <= 1.0 and row["model_eucd"] >= 0.0
+    assert (out / "robot_dance" / "image.png").is_file() and (out / "image.md").is_file()
