@@ -87,6 +87,9 @@ class WorkerSettings(QueueSettings):
     nice: int = 10
     #: Touched at every heartbeat: a container healthcheck reads its age.
     health_file: Path | None = None
+    #: How long the job's own bookkeeping (its meta at start and end) and the worker wait for an
+    #: unreachable Redis before giving up; a restart with AOF takes seconds.
+    redis_wait_s: float = 60.0
 
 
 def cancel_key(job_id: str) -> str:
@@ -266,6 +269,34 @@ def _settings() -> WorkerSettings:
     return _RUNTIME["settings"]
 
 
+def redis_unreachable(exc: BaseException) -> bool:
+    """True for the errors of a Redis that is down or restarting (connection refused/reset, timeout,
+    still loading its AOF)."""
+    import redis.exceptions as rex
+
+    return isinstance(exc, rex.ConnectionError | rex.TimeoutError | rex.BusyLoadingError)
+
+
+def save_meta_waiting(job: Any, wait_s: float) -> None:
+    """``job.save_meta()``, retried with back-off while Redis is unreachable (at most ``wait_s``).
+
+    A job that finishes while Redis restarts must not fail (or take its worker down) for want of one
+    write: its outputs are already in storage, and the meta is what the API reads.
+    """
+    deadline = time.monotonic() + wait_s
+    delay = 0.1
+    while True:
+        try:
+            job.save_meta()
+            return
+        except Exception as exc:
+            if not redis_unreachable(exc) or time.monotonic() + delay > deadline:
+                raise
+            log.warning("job %s: Redis unreachable (%s); retrying the meta write in %.1f s", job.id, exc, delay)
+            time.sleep(delay)
+            delay = min(2.0, delay * 2)
+
+
 def _no_more_retries(job: Any) -> None:
     job.retries_left = 0
     with contextlib.suppress(Exception):  # the in-memory value is what this worker's failure handling reads
@@ -285,7 +316,7 @@ def animate_job(job_id: str) -> dict[str, Any]:
     attempt = int(job.meta.get("attempts", 0)) + 1
     job.meta.update({"attempts": attempt, "attempt_started_at": iso(utcnow())})
     job.meta.pop("progress", None)
-    job.save_meta()
+    save_meta_waiting(job, settings.redis_wait_s)
     reporter = ProgressReporter(job, settings)
     try:
         if reporter.canceled():  # canceled between dequeue and start (rq#2160): never start
@@ -329,7 +360,7 @@ def animate_job(job_id: str) -> dict[str, Any]:
     job.meta.update({"outcome": "succeeded", "outputs": published, "metrics": metrics, "error": None})
     job.meta["progress"] = {"stage": "done", "fraction": 1.0, "updated_at": iso(completed),
                             "window": metrics["windows"], "windows": metrics["windows"]}
-    job.save_meta()
+    save_meta_waiting(job, settings.redis_wait_s)
     storage.write_status(
         job_id, status_record("succeeded", completed, settings, outputs=published, metrics=metrics)
     )

@@ -25,6 +25,7 @@ Warm shutdown on SIGTERM (finish the current job, exit 0) and cold shutdown on a
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -38,7 +39,7 @@ from rq import SimpleWorker
 from rq.utils import now
 from rq.worker.base import WorkerStatus
 
-from worker.jobs import SERIALIZER, WorkerSettings, configure_worker, reap_abandoned
+from worker.jobs import SERIALIZER, WorkerSettings, configure_worker, reap_abandoned, redis_unreachable
 
 log = logging.getLogger("rdmesh.worker")
 
@@ -80,13 +81,36 @@ class AnimationWorker(SimpleWorker):
         with self._current_lock:
             self._current = (job, execution, queue, time.monotonic())
         try:
-            self._beat()  # the short TTL starts now
+            with contextlib.suppress(Exception):  # Redis down: the heartbeat thread keeps trying
+                self._beat()  # the short TTL starts now
             self.perform_job(job, queue, execution)
+        except Exception as exc:
+            # RQ's own bookkeeping of the outcome (registries, status) needs Redis; RQ's loop quits on
+            # any exception from here. When Redis is restarting, wait for it instead: the job's entry
+            # in the started registry then expires and the reaper retries or fails it, as for a lost
+            # worker, and this worker goes on taking jobs.
+            if not redis_unreachable(exc):
+                raise
+            log.warning("job %s: Redis unreachable while recording its outcome (%s); waiting", job.id, exc)
+            self._wait_for_redis()
         finally:
             self.executed_jobs += 1
             with self._current_lock:
                 self._current = None
-        self.set_state(WorkerStatus.IDLE)
+        with contextlib.suppress(Exception):
+            self.set_state(WorkerStatus.IDLE)
+
+    def _wait_for_redis(self) -> None:
+        """Block until Redis answers a PING (at most ``settings.redis_wait_s``, then raise)."""
+        deadline = time.monotonic() + float(self.settings.redis_wait_s)
+        while True:
+            try:
+                self.connection.ping()
+                return
+            except Exception as exc:
+                if not redis_unreachable(exc) or time.monotonic() > deadline:
+                    raise
+                time.sleep(0.5)
 
     # ------------------------------------------------------------------ the thread
     def _beat_loop(self) -> None:

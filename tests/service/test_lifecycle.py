@@ -276,6 +276,30 @@ def test_job_stuck_past_its_timeout_in_a_c_call_is_killed_and_fails_timeout(
 
 
 # ---------------------------------------------------------------------- Redis restart
+def test_job_finishing_while_redis_is_down_succeeds_and_the_worker_lives(
+    api: Api, stack: Stack, tiny_inputs: tuple[Path, Path]
+) -> None:
+    """The job's last meta write meets a stopped Redis: it waits for the restart instead of failing
+    (before: a ConnectionError there took RQ's loop, hence the worker, down)."""
+    w = stack.start_worker(stage_delay_s=0.4)
+    stack.wait_worker_ready(w)
+    jid = api.submit(*tiny_inputs, params=TINY).json()["id"]
+    _wait_running(api, jid, "export")
+    stack.redis.stop()
+    out = stack.storage / "jobs" / jid / "output"
+    published = wait_until(lambda: out.is_dir() and any(out.iterdir()), 60, "outputs published with Redis down")
+    assert published
+    time.sleep(1.5)  # the job is now in its final meta write, retrying
+    assert w.alive(), w.tail()
+    stack.redis.start()
+    job = api.wait_status(jid, ("succeeded", "failed"), 60)
+    assert job["status"] == "succeeded", job["error"]
+    assert job["metrics"]["attempts"] == 1  # finished by its own attempt, not retried by the reaper
+    assert w.alive(), "the worker died with the Redis outage"
+    jid2 = api.submit(*tiny_inputs, params={**TINY, "seed": 1}).json()["id"]
+    assert api.wait_status(jid2, ("succeeded", "failed"), 120)["status"] == "succeeded"
+
+
 def test_redis_restart_keeps_queued_and_running_jobs(
     api: Api, stack: Stack, tiny_inputs: tuple[Path, Path]
 ) -> None:
