@@ -248,12 +248,14 @@ async function showResult(job) {
   state.urls.forEach((u) => URL.revokeObjectURL(u));
   state.urls = [];
   const out = job.outputs;
-  const [glb, report, preview] = await Promise.all([
+  const [glb, report, preview, posed] = await Promise.all([
     blobOf(out.animation),
     blobOf(out.report),
     out.preview ? blobOf(out.preview) : null,
+    out.posed ? blobOf(out.posed) : null, // an image job: the mesh in the image's pose
   ]);
   link('dl-glb', glb, `${job.id}_animation.glb`);
+  link('dl-posed', posed, `${job.id}_posed.glb`);
   link('dl-report', report, `${job.id}_report.json`);
   link('dl-preview', preview, `${job.id}_preview.mp4`);
   const rep = JSON.parse(await report.text());
@@ -299,7 +301,7 @@ function tick(t, playing) {
   if (document.activeElement !== s) s.value = t;
   $('time').textContent = `${t.toFixed(2)} s`;
   const v = $('input-video');
-  if (v.readyState < 1) return;
+  if (v.hidden || v.readyState < 1) return; // a still image has no time to follow
   if (playing) {
     if (v.paused) v.play().catch(() => {});
     if (Math.abs(v.currentTime - t) > 0.15) v.currentTime = t;
@@ -332,6 +334,24 @@ function sizeOf(bytes) {
   return `${(bytes / (1 << 20)).toFixed(1)} MiB`;
 }
 
+/** Show the chosen video, or a still image (pose retargeting), beside the result. */
+function showInput(f) {
+  const v = $('input-video');
+  const img = $('input-image');
+  [v.src, img.src].filter(Boolean).forEach((u) => URL.revokeObjectURL(u));
+  const still = f.type.startsWith('image/') || /\.(png|jpe?g|webp)$/i.test(f.name);
+  v.hidden = still;
+  img.hidden = !still;
+  if (still) {
+    v.removeAttribute('src');
+    img.src = URL.createObjectURL(f);
+  } else {
+    img.removeAttribute('src');
+    v.src = URL.createObjectURL(f);
+  }
+  $('input-caption').textContent = still ? 'Input image' : 'Input video';
+}
+
 function fileInput(kind) {
   const input = $(kind);
   const drop = $(`${kind}-drop`);
@@ -339,11 +359,7 @@ function fileInput(kind) {
     const f = input.files[0];
     $(`${kind}-name`).textContent = f ? `${f.name} (${sizeOf(f.size)})` : 'none';
     drop.classList.toggle('chosen', !!f);
-    if (kind === 'video' && f) {
-      const v = $('input-video');
-      if (v.src) URL.revokeObjectURL(v.src);
-      v.src = URL.createObjectURL(f);
-    }
+    if (kind === 'video' && f) showInput(f);
   };
   input.addEventListener('change', changed);
   drop.addEventListener('dragover', (e) => {

@@ -1,6 +1,6 @@
 // Browser checks of the try-it page, in headless Chromium through playwright-core.
 // Run by tests/web/test_page.py:  node browser.mjs SCENARIO CONFIG_JSON
-// (SCENARIO: happy | errors). Prints one JSON line of measured figures; any failed check
+// (SCENARIO: happy | errors | image). Prints one JSON line of measured figures; any failed check
 // throws, so the process exits non-zero with the reason on stderr.
 import assert from 'node:assert/strict';
 import { mkdirSync, readFileSync } from 'node:fs';
@@ -237,6 +237,43 @@ async function happy(browser, logs) {
   return figures;
 }
 
+/** A still image instead of a video: the page shows it, runs the job and offers posed.glb. */
+async function image(browser, logs) {
+  const figures = {};
+  const page = await open(browser, cfg.page, logs);
+  await page.fill('#api-key', cfg.key);
+  await choose(page, cfg.mesh, cfg.image);
+  await page.fill('[name=steps]', String(cfg.steps));
+  if (await page.$('[name=refine]')) await page.selectOption('[name=refine]', 'off');
+  const shown = await page.evaluate(() => ({
+    imageHidden: document.getElementById('input-image').hidden,
+    videoHidden: document.getElementById('input-video').hidden,
+    caption: document.getElementById('input-caption').textContent,
+  }));
+  assert.deepEqual(shown, { imageHidden: false, videoHidden: true, caption: 'Input image' });
+  await page.waitForFunction(() => document.getElementById('input-image').naturalWidth > 0);
+  await page.click('#submit');
+  await page.waitForSelector('body[data-result=ready]', { timeout: 180_000 });
+  const job = await page.evaluate(() => window.rdmesh.job);
+  assert.equal(job.status, 'succeeded');
+  assert.ok(job.outputs.posed, 'an image job lists posed.glb');
+  const a = await viewerState(page);
+  await page.waitForTimeout(500);
+  const b = await viewerState(page);
+  assert.ok(a.weights.length > 1, `the transition has ${a.weights.length} morph targets`);
+  const dl = await page.evaluate(async () => {
+    const a = document.getElementById('dl-posed');
+    const buf = new Uint8Array(await (await fetch(a.href)).arrayBuffer());
+    return { hidden: a.hidden, download: a.download, bytes: buf.length, head: String.fromCharCode(...buf.slice(0, 4)) };
+  });
+  assert.ok(!dl.hidden && dl.download.endsWith('_posed.glb') && dl.head === 'glTF', JSON.stringify(dl));
+  await page.screenshot({ path: shot('image'), fullPage: true });
+  figures.frames_played = [a.frame, b.frame];
+  figures.downloads = { posed: dl.bytes, job: job.id };
+  await page.close();
+  return figures;
+}
+
 async function errors(browser, logs) {
   const figures = {};
   const page = await open(browser, cfg.page, logs);
@@ -300,7 +337,7 @@ const logs = [];
 try {
   const webgl = await (await browser.newPage()).evaluate(() => !!document.createElement('canvas').getContext('webgl2'));
   assert.ok(webgl, 'no WebGL2 in this Chromium');
-  const figures = await { happy, errors }[scenario](browser, logs);
+  const figures = await { happy, errors, image }[scenario](browser, logs);
   const crashes = logs.filter((l) => l.startsWith('pageerror'));
   assert.deepEqual(crashes, [], 'uncaught errors in the page');
   console.log(JSON.stringify({ scenario, browser: browser.version(), ...figures, logs }));

@@ -128,6 +128,19 @@ def test_page_runs_a_job_and_plays_the_result(web_stack: dict) -> None:
     assert figures["scrub_max_vertex_move"] > 0
 
 
+def test_page_poses_the_mesh_from_an_image(web_stack: dict, tmp_path: Path) -> None:
+    """A still image in the video slot: shown as an image, the job runs, posed.glb is offered."""
+    from tests.worker.media_cases import first_frame, save_image
+
+    api: Api = web_stack["api"]
+    png = save_image(tmp_path / "pose.png", first_frame())
+    cfg = {**_base_cfg(web_stack), "page": f"{api.base_url}/", "image": str(png)}
+    figures = run_browser("image", cfg, web_stack["stack"])
+    job_id = figures["downloads"]["job"]
+    posed = api.client.get(f"/jobs/{job_id}/posed.glb", headers={"X-API-Key": KEY})
+    assert posed.status_code == 200 and len(posed.content) == figures["downloads"]["posed"]
+
+
 def test_page_from_another_origin_shows_errors_and_cancels(web_stack: dict) -> None:
     """Cross-origin (CORS), keys on: the page shows the API's problem documents and cancels a job."""
     api: Api = web_stack["api"]
