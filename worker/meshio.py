@@ -392,15 +392,8 @@ def export_animated_glb(
     if quantize not in ("float32", "int16"):
         raise InvalidParameters("bad_quantize", f"quantize must be float32 or int16, not {quantize!r}")
 
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    doc = copy.deepcopy(source.document.json)
-    with tempfile.TemporaryFile(dir=out.parent, prefix=".glb-spool-") as spool:
-        builder = BinaryBuilder(doc, _merged_buffer(doc, source.document.buffers), spool=spool)
-        doc.pop("animations", None)
-        _drop_skins(doc, source.instances)
-        node_mesh = _unshare_meshes(doc, source.instances)
-
+    with rewrite_glb(source, out) as rw:
+        doc, builder, node_mesh = rw.doc, rw.builder, rw.node_mesh
         # Group instances by the (possibly duplicated) mesh they now draw.
         by_mesh: dict[int, list[PrimitiveInstance]] = {}
         for inst in source.instances:
@@ -451,12 +444,39 @@ def export_animated_glb(
                 exts = doc.setdefault(key, [])
                 if "KHR_mesh_quantization" not in exts:
                     exts.append("KHR_mesh_quantization")
+    return ExportStats(path=rw.path, bytes=rw.size, frames=T, vertices=source.n_vertices, target_bytes=target_bytes)
+
+
+@dataclass
+class GlbRewrite:
+    """A copy of a source document being rewritten: its binary builder and the node -> mesh map."""
+
+    path: Path
+    doc: dict[str, Any]
+    builder: BinaryBuilder
+    node_mesh: dict[int, int]
+    size: int = 0  # bytes written, set when the rewrite is saved
+
+
+@contextlib.contextmanager
+def rewrite_glb(source: Mesh, out: str | Path) -> Iterator[GlbRewrite]:
+    """Rewrite ``source``'s glTF into a GLB at ``out``: yields the document (animations and skins
+    dropped, meshes unshared per node) over one merged buffer spooled to a temporary file; on a clean
+    exit the GLB is written beside ``out`` and renamed over it (nothing is left on an error)."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    doc = copy.deepcopy(source.document.json)
+    with tempfile.TemporaryFile(dir=out.parent, prefix=".glb-spool-") as spool:
+        builder = BinaryBuilder(doc, _merged_buffer(doc, source.document.buffers), spool=spool)
+        doc.pop("animations", None)
+        _drop_skins(doc, source.instances)
+        rw = GlbRewrite(out, doc, builder, _unshare_meshes(doc, source.instances))
+        yield rw
         doc["buffers"] = [{"byteLength": builder.size + (-builder.size % 4)}]
         doc.setdefault("asset", {})["generator"] = "rdmesh"
         tmp = out.with_name(out.name + ".tmp")
-        size = write_glb_file(tmp, doc, builder)
+        rw.size = write_glb_file(tmp, doc, builder)
     tmp.replace(out)
-    return ExportStats(path=out, bytes=size, frames=T, vertices=source.n_vertices, target_bytes=target_bytes)
 
 
 def _merged_buffer(doc: dict[str, Any], buffers: list[bytes]) -> bytes:

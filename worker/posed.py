@@ -9,15 +9,12 @@ vertices that share a position and a source normal, so UV seams stay smooth and 
 
 from __future__ import annotations
 
-import copy
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from worker.errors import InvalidParameters
-from worker.gltf import BinaryBuilder, write_glb_file
-from worker.meshio import Mesh, _drop_skins, _merged_buffer, _transform, _unshare_meshes
+from worker.meshio import Mesh, _transform, rewrite_glb
 
 
 def posed_normals(mesh: Mesh, positions: np.ndarray) -> np.ndarray:
@@ -68,15 +65,9 @@ def export_posed_glb(source: Mesh, positions: np.ndarray, out: str | Path) -> in
     positions = np.asarray(positions, dtype=np.float64)
     if positions.shape != (source.n_vertices, 3) or not np.isfinite(positions).all():
         raise InvalidParameters("bad_frames", f"positions must be finite ({source.n_vertices}, 3)")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     normals = posed_normals(source, positions)
-    doc = copy.deepcopy(source.document.json)
-    with tempfile.TemporaryFile(dir=out.parent, prefix=".glb-spool-") as spool:
-        builder = BinaryBuilder(doc, _merged_buffer(doc, source.document.buffers), spool=spool)
-        doc.pop("animations", None)
-        _drop_skins(doc, source.instances)
-        node_mesh = _unshare_meshes(doc, source.instances)
+    with rewrite_glb(source, out) as rw:
+        doc, builder, node_mesh = rw.doc, rw.builder, rw.node_mesh
         for inst in source.instances:
             mesh = doc["meshes"][node_mesh[inst.node]]
             prim = mesh["primitives"][inst.primitive]
@@ -95,9 +86,4 @@ def export_posed_glb(source: Mesh, positions: np.ndarray, out: str | Path) -> in
             if isinstance(mesh.get("extras"), dict):
                 mesh["extras"].pop("targetNames", None)
             doc["nodes"][inst.node].pop("weights", None)
-        doc["buffers"] = [{"byteLength": builder.size + (-builder.size % 4)}]
-        doc.setdefault("asset", {})["generator"] = "rdmesh"
-        tmp = out.with_name(out.name + ".tmp")
-        size = write_glb_file(tmp, doc, builder)
-    tmp.replace(out)
-    return size
+    return rw.size
