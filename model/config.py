@@ -91,6 +91,9 @@ class SamplerConfig:
     method: SamplerMethod = "midpoint"
     steps: int = 64  # grid points of linspace(0, 1, steps): steps-1 intervals
     guidance_scale: float = 1.0
+    # The start state is noise_scale · N(0, I) (1: the release). Below 1 the ODE starts nearer the
+    # noise distribution's centre: samples move toward the conditional mean (a temperature).
+    noise_scale: float = 1.0
 
 
 #################################################################################

@@ -162,12 +162,13 @@ def sample(
     generator: torch.Generator | None = None,
     null_video: torch.Tensor | VideoContext | None = None,
     autocast_dtype: torch.dtype | None = None,
+    noise_scale: float = 1.0,
 ) -> SampleResult:
     """Classifier-free-guidance ODE sampler of the release (``rf_sample_vc_misalign``).
 
     x0: (B, K, L) clean rescaled geometry latent; video: (B, L_v, V) features or a precomputed
     :class:`VideoContext`; x1: optional (B, K, L1) jump latent held fixed (the ``--no_jump`` mode).
-    The state starts at ``noise`` (B, K, C) (else ``torch.randn``) and is integrated over
+    The state starts at ``noise`` (B, K, C) (else ``noise_scale · torch.randn``) and is integrated over
     ``linspace(0, 1, steps)`` with ``midpoint`` (as released; 2 calls per interval) or ``euler``
     (1 call). Each call evaluates [conditional; null] as one batch of 2B, the null condition being
     all-zero video features (or ``null_video``), with x0 (and x1) clamped, and mixes
@@ -185,7 +186,7 @@ def sample(
     else:
         nv = torch.zeros_like(video) if null_video is None else null_video
         ctx = model.video_context(torch.cat([video, nv]))  # one batch of 2B, as released
-    x = torch.randn((b, k, c), generator=generator).to(x0.device) if noise is None else noise.clone()
+    x = noise.clone() if noise is not None else noise_scale * torch.randn((b, k, c), generator=generator).to(x0.device)
     x0_2 = torch.cat([x0, x0])
     x1_2 = None if x1 is None else torch.cat([x1, x1])
     times: list[float] = []

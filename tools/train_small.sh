@@ -20,11 +20,20 @@ THREADS=${THREADS:-2}
 N_TRAIN=${N_TRAIN:-3000}       # training clips
 N_VAL=${N_VAL:-32}            # validation clips used during training
 N_TEST=${N_TEST:-200}         # held-out clips of the acceptance figures
-VAE_STEPS=${VAE_STEPS:-6000}
+VAE_STEPS=${VAE_STEPS:-4500}
 VAE_LR=${VAE_LR:-1e-3}
-VAE_MIN=${VAE_MIN:-65}        # wall-time cap of the VAE stage (minutes; resumable)
-DIT_STEPS=${DIT_STEPS:-2000}
-DIT_MIN=${DIT_MIN:-45}
+VAE_MIN=${VAE_MIN:-50}        # wall-time cap of the VAE stage (minutes; resumable)
+DIT_STEPS=${DIT_STEPS:-4000}
+DIT_LR=${DIT_LR:-5e-4}
+DIT_MIN=${DIT_MIN:-44}
+# bf16 autocast for the DiT stage where the CPU has bf16 units (AMX / AVX512-BF16: measured 3x faster
+# per step on this project's Xeon); on other CPUs bf16 is emulated and slower, so fp32.
+DIT_BF16=${DIT_BF16:-auto}
+if [ "$DIT_BF16" = auto ]; then
+    if grep -q -E 'amx_bf16|avx512_bf16' /proc/cpuinfo 2>/dev/null; then DIT_BF16=1; else DIT_BF16=0; fi
+fi
+BF16=()
+if [ "$DIT_BF16" = 1 ]; then BF16=(--bf16); fi
 OUT=${OUT:-model/weights/small.safetensors}
 INIT_FROM=${INIT_FROM:-}      # a bundle to warm-start the VAE and the DiT from (fresh optimisers)
 T="--threads $THREADS"
@@ -43,8 +52,9 @@ fi
 "$BIN/rdmesh" train vae --data "$DATA" --run "$RUN" --steps "$VAE_STEPS" --lr "$VAE_LR" --minutes "$VAE_MIN" \
     --no-sample-posterior --train-clips "$N_TRAIN" --val-clips "$N_VAL" "${INIT[@]}" $T
 "$BIN/rdmesh" train latents --data "$DATA" --run "$RUN" --train-clips "$N_TRAIN" --val-clips "$N_VAL" $T
-"$BIN/rdmesh" train dit --data "$DATA" --run "$RUN" --steps "$DIT_STEPS" --minutes "$DIT_MIN" \
-    --train-clips "$N_TRAIN" --val-clips "$N_VAL" "${INIT[@]}" $T
+"$BIN/rdmesh" train dit --data "$DATA" --run "$RUN" --steps "$DIT_STEPS" --lr "$DIT_LR" --warmup 100 --batch 16 \
+    --val-every 300 --val-gen-clips 16 --minutes "$DIT_MIN" --train-clips "$N_TRAIN" --val-clips "$N_VAL" \
+    "${BF16[@]}" "${INIT[@]}" $T
 "$BIN/rdmesh" train bundle --run "$RUN" -o "$OUT"
 "$BIN/rdmesh" train eval --data "$DATA" --split test --clips "$N_TEST" --weights "$OUT" \
     --cache "$RUN" -o "$RUN/eval.json" $T

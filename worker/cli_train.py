@@ -161,6 +161,7 @@ def eval_cmd(
     split: str = "val",
     steps: int | None = None,
     guidance: float | None = None,
+    noise_scale: Annotated[float | None, typer.Option(help="sampler start-noise scale (default: the preset's)")] = None,
     seed: int = 0,
     batch: int = 8,
     threads: int = 2,
@@ -176,7 +177,8 @@ def eval_cmd(
 
     bundle = load_bundle(weights or BUNDLED_SMALL)
     items = prepared_split(data, split, bundle.config, bundle.video_config.pool, cache, clips)
-    res = evaluate_bundle(bundle, items, batch_size=batch, steps=steps, guidance_scale=guidance, seed=seed)
+    res = evaluate_bundle(bundle, items, batch_size=batch, steps=steps, guidance_scale=guidance, seed=seed,
+                          noise_scale=noise_scale)
     res.update(
         {
             "weights": str(weights or BUNDLED_SMALL),
@@ -184,6 +186,7 @@ def eval_cmd(
             "split": split,
             "steps": steps or bundle.config.sampler.steps,
             "guidance": bundle.config.sampler.guidance_scale if guidance is None else guidance,
+            "noise_scale": bundle.config.sampler.noise_scale if noise_scale is None else noise_scale,
         }
     )
     text = json.dumps(res, indent=1)

@@ -172,6 +172,7 @@ class ModelRunner:
                 guidance_scale=cfg.sampler.guidance_scale if cfg_scale is None else cfg_scale,
                 method=cfg.sampler.method,
                 generator=gen,
+                noise_scale=cfg.sampler.noise_scale,
                 autocast_dtype=torch.bfloat16 if self.autocast_bf16 else None,
             )
             timings["sample"] = time.perf_counter() - t0

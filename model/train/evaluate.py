@@ -31,6 +31,7 @@ def evaluate_bundle(
     guidance_scale: float | None = None,
     seed: int = 0,
     progress: bool = True,
+    noise_scale: float | None = None,
 ) -> dict[str, float]:
     """Mean figures over ``clips`` (and the wall time)."""
     cfg = bundle.config
@@ -42,7 +43,8 @@ def evaluate_bundle(
         rec.append(eucd(reconstruct(bundle.vae, cfg, b), b.seq, b.cond, m))
         tokens = bundle.video_encoder.forward_pooled(b.pooled)
         pred = generate(cfg, bundle.vae, bundle.dit, bundle.video_encoder, bundle.stats, b.cond, m, b.graph,
-                        tokens, steps=steps, guidance_scale=guidance_scale, seed=seed + i)
+                        tokens, steps=steps, guidance_scale=guidance_scale, seed=seed + i,
+                        noise_scale=noise_scale)
         gen.append(eucd(pred, b.seq, b.cond, m))
         first.append(first_frame_eucd(pred, b.seq, b.cond, m))
         stat = static_baseline(b.cond, cfg.T)

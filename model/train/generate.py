@@ -33,6 +33,7 @@ def generate(
     guidance_scale: float | None = None,
     method: str | None = None,
     seed: int = 0,
+    noise_scale: float | None = None,
 ) -> torch.Tensor:
     """cond: (B, N, 3) normalised condition meshes, video_tokens: (B, L, V) from ``encoder`` ->
     generated sequences (B, T, N, 3) in the normalised space. Deterministic for a fixed ``seed``."""
@@ -41,7 +42,8 @@ def generate(
     x0_raw, e0, _ = vae.encode_geometry(cond, valid_mask, graph, k)
     x0 = (x0_raw - stats.f0_mean) / stats.f0_std  # (B, K, L) rescaled geometry latent
     gen = torch.Generator().manual_seed(seed)
-    noise = torch.randn((cond.shape[0], k, dit.cfg.output_channels), generator=gen)
+    tau = s.noise_scale if noise_scale is None else noise_scale
+    noise = tau * torch.randn((cond.shape[0], k, dit.cfg.output_channels), generator=gen)
     res = flow.sample(
         dit,
         x0,

@@ -375,12 +375,30 @@ def test_sampler_euler_counts_and_clamps():
     torch.testing.assert_close(one.samples[..., 8:], x[..., 8:], atol=1e-6, rtol=1e-5)
 
 
+def test_sampler_noise_scale_scales_the_start_state():
+    """noise_scale multiplies the drawn start noise: 1 is the release's sampler, 0 starts at the centre."""
+    dit = perturb(RDMeshDiT(fixture().dit), seed=1)
+    x0, vid = torch.randn(1, 16, 8), torch.randn(1, 4, 3072)
+
+    def run(seed: int, **kw) -> torch.Tensor:
+        g = torch.Generator().manual_seed(seed)
+        return flow.sample(dit, x0, vid, steps=4, guidance_scale=2.0, method="euler", generator=g, **kw).samples
+
+    drawn = torch.randn((1, 16, 20), generator=torch.Generator().manual_seed(5))
+    explicit = flow.sample(dit, x0, vid, steps=4, guidance_scale=2.0, method="euler", noise=0.5 * drawn).samples
+    torch.testing.assert_close(run(5, noise_scale=0.5), explicit)
+    torch.testing.assert_close(run(5), run(5, noise_scale=1.0))
+    assert torch.equal(run(1, noise_scale=0.0), run(2, noise_scale=0.0))  # no noise: the seed plays no part
+    assert not torch.equal(run(1), run(2))
+
+
 def test_sampler_bf16_autocast_close_to_fp32():
     torch.manual_seed(0)
-    dit = perturb(RDMeshDiT(dataclasses.replace(small().dit, layers=2)), seed=2)
-    x0 = torch.randn(1, 64, 16)
-    vid = torch.randn(1, 32, 256)
-    noise = torch.randn(1, 64, 40)
+    cfg = small()
+    dit = perturb(RDMeshDiT(dataclasses.replace(cfg.dit, layers=2)), seed=2)
+    x0 = torch.randn(1, 64, cfg.vae.latent_dim)
+    vid = torch.randn(1, 32, cfg.dit.video_dim)
+    noise = torch.randn(1, 64, cfg.vae.latent_channels)
     a = flow.sample(dit, x0, vid, steps=5, guidance_scale=2.0, method="euler", noise=noise).samples
     b = flow.sample(
         dit, x0, vid, steps=5, guidance_scale=2.0, method="euler", noise=noise, autocast_dtype=torch.bfloat16
