@@ -223,7 +223,7 @@ def small() -> ModelConfig:
             dit_layers=1,
             video_dim=256,
         ),
-        sampler=SamplerConfig(method="euler", steps=13, guidance_scale=2.0),
+        sampler=SamplerConfig(method="euler", steps=13, guidance_scale=2.0, noise_scale=0.5),
         num_hops=3,
         alpha_hops=0.5,
         min_tokens=256,
