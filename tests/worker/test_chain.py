@@ -85,8 +85,12 @@ def test_seams_do_not_jump_more_than_the_windows_move(chained) -> None:
     inside the two windows that meet there (recomputed here from the exported frames)."""
     res, _, _ = chained
     rep = res.report
-    x = res.frames.astype(np.float64)
-    speed = np.linalg.norm(np.diff(x, axis=0), axis=-1)  # (299, N)
+    # The report measures the model's vertex set (the welded mesh): UV-seam duplicates, which move
+    # identically, would weight some vertices twice in a mean over the exported vertices.
+    weld_inverse = load_mesh(EXAMPLE / "mesh.glb").weld_inverse
+    first = np.unique(weld_inverse, return_index=True)[1]
+    x = res.frames[:, first].astype(np.float64)  # (300, welded, 3)
+    speed = np.linalg.norm(np.diff(x, axis=0), axis=-1)  # (299, welded)
     plan = plan_windows(300, 64, 16)
     inside = np.ones(299, bool)
     for w in plan[1:]:
@@ -94,15 +98,17 @@ def test_seams_do_not_jump_more_than_the_windows_move(chained) -> None:
     lines = []
     for k, w in enumerate(plan[1:], start=1):
         a, b = w.start, w.start + w.overlap
-        jump = np.linalg.norm(x[a:b + 1] - 2 * x[a - 1:b] + x[a - 2:b - 1], axis=-1).mean(axis=1).max()
-        lo, hi = plan[k - 1].start, w.stop - 1
+        # |v_t - v_(t-1)| for t = a-1 .. b (every velocity change the blend can cause), the windows'
+        # mean |v| over their steps that touch no shared frame
+        jump = np.linalg.norm(x[a:b + 2] - 2 * x[a - 1:b + 1] + x[a - 2:b], axis=-1).mean(axis=1).max()
+        lo, hi = plan[k - 1].start, min(299, w.stop)
         local = speed[lo:hi][inside[lo:hi]].mean()
         ratio = jump / local
         lines.append(f"seam {k} (frames {a}-{b - 1}): jump {jump:.4f}, mean velocity {local:.4f}, ratio {ratio:.2f}"
                      f" (report {rep['seams'][k - 1]['ratio']:.2f}, p95 {rep['seams'][k - 1]['ratio_p95']:.2f};"
                      f" largest jump inside these windows, away from the seam: "
                      f"{rep['seams'][k - 1]['ratio_inside']:.2f})")
-        assert ratio == pytest.approx(rep["seams"][k - 1]["ratio"], rel=0.05)  # exported = stitched motion
+        assert ratio == pytest.approx(rep["seams"][k - 1]["ratio"], rel=1e-3)  # exported = stitched motion
     print("\n" + "\n".join(lines))
     print("jump offsets of the windows (relative to the mesh size):",
           [w["jump_offset"] for w in rep["windows"]])
