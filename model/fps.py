@@ -38,17 +38,23 @@ __all__ = [
 
 
 @numba.njit(cache=True, nogil=True)
+def _add_squared_distances(rows, length, last, acc):  # pragma: no cover - jit compiled
+    """acc[p] += Σ_c (rows[c, p] − rows[c, last])² for p < length, feature by feature (pytorch3d's order)."""
+    for c in range(rows.shape[0]):
+        y = rows[c, last]
+        row = rows[c]
+        for p in range(length):
+            d = row[p] - y
+            acc[p] += d * d
+
+
+@numba.njit(cache=True, nogil=True)
 def _plain_step(xt, length, last, best, dist):  # pragma: no cover - jit compiled
     """One step over every point: distances to point ``last``, running minima ``best`` updated in
     place; returns the arg-max of ``best`` (ties to the lowest index). ``dist``: (N,) scratch."""
     for p in range(length):
         dist[p] = np.float32(0.0)
-    for c in range(xt.shape[0]):  # feature by feature, as pytorch3d accumulates
-        y = xt[c, last]
-        row = xt[c]
-        for p in range(length):
-            d = row[p] - y
-            dist[p] += d * d
+    _add_squared_distances(xt, length, last, dist)
     arg = 0
     top = np.float32(-1.0)
     for p in range(length):
@@ -88,7 +94,6 @@ def _fps_kernel_pruned(xt, xr, pt, res, length, k, out, rel, abs_tol):  # pragma
     i.e. when its exact distance cannot be below its running minimum. Returns the exact-distance count.
     """
     c_dim = xt.shape[0]
-    r_dim = pt.shape[0]
     m = min(k, length)
     if m <= 0:
         return 0
@@ -108,12 +113,7 @@ def _fps_kernel_pruned(xt, xr, pt, res, length, k, out, rel, abs_tol):  # pragma
             for p in range(length):
                 t = res[p] - rc
                 work[p] = t * t
-            for j in range(r_dim):
-                yj = pt[j, last]
-                row = pt[j]
-                for p in range(length):
-                    d = row[p] - yj
-                    work[p] += d * d
+            _add_squared_distances(pt, length, last, work)  # plus the distance in the PCA subspace
             xl = xr[last]
             for p in range(length):
                 v = best[p]
