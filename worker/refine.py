@@ -2,7 +2,8 @@
 
 The deformation is low-dimensional: per-frame rotations and translations of ``K`` control nodes chosen
 by farthest point sampling on the condition mesh, blended to the vertices with smooth weights over
-geodesic (mesh-graph) distance (embedded deformation), a per-frame rigid motion of the whole subject,
+geodesic (mesh-graph) distance (embedded deformation), coarse to fine (passes with fewer nodes first,
+each from the previous pass's result), a per-frame rigid motion of the whole subject,
 and one global image similarity (scale, translation) between the camera of DESIGN.md §3 and the video's
 framing, first estimated in closed form from the per-frame bounding boxes.
 
@@ -55,7 +56,7 @@ class RefineSettings:
     lr_global_trans: float = 0.04
     w_out: float = 1.0
     w_cov: float = 1.0
-    w_edge: float = 30.0
+    w_edge: float = 60.0
     w_arap: float = 10.0
     w_acc: float = 5.0
     w_depth: float = 0.5
@@ -63,11 +64,15 @@ class RefineSettings:
     cover_every: int = 4  # iterations between coverage renders (nearest-sample assignments are kept)
     edge_subset: int = 400  # random mesh edges in the edge-length term
     max_seconds: float | None = None  # safety net only: stop early past this wall time
+    # Coarse-to-fine: (nodes, iterations) passes run first, each from the previous pass's result, the
+    # rigid stage in the first pass only; then this level (``nodes``, ``iters``) from their result.
+    coarse: tuple[tuple[int, int], ...] = ()
 
 
 MODES: dict[str, RefineSettings] = {
-    "fast": RefineSettings(nodes=64, samples=1000, iters_global=30, iters=150),
-    "full": RefineSettings(nodes=128, samples=2500, edge_subset=1000, iters_global=50, iters=500),
+    "fast": RefineSettings(nodes=64, samples=1000, iters_global=30, iters=90, coarse=((16, 60),)),
+    "full": RefineSettings(nodes=128, samples=2000, edge_subset=1000, iters_global=50, iters=200,
+                           coarse=((16, 100), (48, 100))),
 }
 
 
@@ -343,8 +348,10 @@ def refine_sequence(
     """Refine ``init`` (T, N, 3), an animation of ``cond`` (N, 3) with ``faces`` (F, 3), so its silhouettes
     seen by the camera of DESIGN.md §3 match ``masks`` (T, S, S), the video's framed silhouettes.
 
-    ``mode`` is ``"fast"``, ``"full"`` or explicit :class:`RefineSettings`. Deterministic for a given
-    ``seed`` (surface samples) and thread count. ``progress(fraction)`` is called now and then.
+    ``mode`` is ``"fast"``, ``"full"`` or explicit :class:`RefineSettings`. Its ``coarse`` passes run first
+    (fewer nodes, each pass from the previous one's result, the rigid stage in the first only), then the
+    mode's own node count. Deterministic for a given ``seed`` (surface samples) and thread count.
+    ``progress(fraction)`` is called now and then, rising across the passes.
     """
     cfg = MODES[mode] if isinstance(mode, str) else mode
     t_start = time.perf_counter()
@@ -353,6 +360,32 @@ def refine_sequence(
     masks = np.asarray(masks, dtype=np.float32)
     if init.ndim != 3 or init.shape[1:] != cond.shape or masks.ndim != 3 or masks.shape[0] != init.shape[0]:
         raise ValueError(f"shapes: cond {cond.shape}, init {init.shape}, masks {masks.shape}")
+    levels = [replace(cfg, nodes=k, iters=n, coarse=(), iters_global=cfg.iters_global if i == 0 else 0)
+              for i, (k, n) in enumerate(cfg.coarse)]
+    levels.append(replace(cfg, coarse=(), iters_global=0 if levels else cfg.iters_global))
+    work = [lv.iters_global + lv.iters for lv in levels]
+    done, iters, first, res = 0, 0, None, None
+    for lv, n in zip(levels, work, strict=True):
+        budget = None if cfg.max_seconds is None else max(cfg.max_seconds - (time.perf_counter() - t_start), 0.0)
+
+        def part(f: float, done: int = done, n: int = n) -> None:
+            if progress is not None:
+                progress((done + f * n) / sum(work))
+
+        res = _refine_level(cond, faces, init if res is None else res.frames, masks, replace(lv, max_seconds=budget),
+                            seed, part)
+        first = res.iou_start if first is None else first
+        done += n
+        iters += res.iterations
+    assert res is not None
+    return RefineResult(frames=res.frames, iou_start=first, iou_end=res.iou_end, iterations=iters,
+                        seconds=time.perf_counter() - t_start, losses=res.losses)
+
+
+def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: np.ndarray, cfg: RefineSettings,
+                  seed: int, progress: Any) -> RefineResult:
+    """One embedded-deformation pass of :func:`refine_sequence` with ``cfg.nodes`` control nodes."""
+    t_start = time.perf_counter()
     pb = _Problem(cond, faces, init, masks, cfg, seed)
     p = _Params(pb.T, len(pb.node_idx))
     iou_start = _iou(pb.render(pb.x0.numpy()), pb.fg)

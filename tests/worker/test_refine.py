@@ -30,7 +30,8 @@ from worker.runner import ModelRunner
 
 S = 128
 T = 16
-QUICK = settings("fast", nodes=24, samples=600, edge_subset=600, iters_global=30, iters=90, max_seconds=None)
+QUICK = settings("fast", nodes=24, samples=600, edge_subset=600, iters_global=30, iters=90, max_seconds=None,
+                 coarse=())
 
 
 def _bar() -> tuple[np.ndarray, np.ndarray]:
@@ -86,6 +87,23 @@ def test_refinement_is_deterministic(scene) -> None:
     a = refine_sequence(cond, faces, static, masks, cfg, seed=3)
     b = refine_sequence(cond, faces, static, masks, cfg, seed=3)
     np.testing.assert_array_equal(a.frames, b.frames)
+
+
+def test_coarse_to_fine_passes_chain(scene) -> None:
+    cond, faces, masks = scene["cond"], scene["faces"], scene["masks"]
+    static = np.repeat(cond[None], T, axis=0)
+    cfg = settings("fast", nodes=24, samples=400, edge_subset=300, iters_global=10, iters=20, max_seconds=None,
+                   coarse=((6, 15), (12, 15)))
+    seen: list[float] = []
+    res = refine_sequence(cond, faces, static, masks, cfg, seed=0, progress=seen.append)
+    # Every pass ran (the rigid stage once), progress rose across them, the start IoU is the input's.
+    assert res.iterations == 10 + 15 + 15 + 20
+    assert seen == sorted(seen) and seen[0] == 0.0 and seen[-1] < 1.0 and len(seen) >= 6
+    one = refine_sequence(cond, faces, static, masks, settings("fast", nodes=24, samples=400, edge_subset=300,
+                                                               iters_global=0, iters=1, coarse=()), seed=0)
+    np.testing.assert_array_equal(res.iou_start, one.iou_start)
+    # Each pass starts where the last ended: the chain ends far better than it began.
+    assert res.iou_end.mean() > res.iou_start.mean() + 0.2, (res.iou_start.mean(), res.iou_end.mean())
 
 
 def test_job_step_keeps_the_better_start_and_falls_back(scene) -> None:
