@@ -70,7 +70,7 @@ class RefineSettings:
 
 
 MODES: dict[str, RefineSettings] = {
-    "fast": RefineSettings(nodes=64, samples=1000, iters_global=30, iters=90, coarse=((16, 60),)),
+    "fast": RefineSettings(nodes=64, samples=1000, iters_global=30, iters=90, coarse=((16, 60),), cover_every=6),
     "full": RefineSettings(nodes=128, samples=2000, edge_subset=1000, iters_global=50, iters=200,
                            coarse=((16, 100), (48, 100))),
 }
