@@ -179,6 +179,23 @@ def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------ the refinement
+@dataclass(frozen=True)
+class _Masks:
+    """What the losses read of the video's framed silhouettes; the same for every coarse-to-fine pass."""
+
+    fg: np.ndarray  # (T, S, S) bool
+    fg_count: np.ndarray  # (T,) foreground pixels, at least 1
+    dt: torch.Tensor  # (T, 1, S, S) distance to the mask (0 inside), sampled bilinearly at pixel centres
+
+    @classmethod
+    def of(cls, masks: np.ndarray) -> _Masks:
+        fg = masks > FOREGROUND_THRESHOLD
+        dt = np.stack([ndimage.distance_transform_edt(~m) for m in fg]).astype(np.float32)
+        dt = np.maximum(dt - 0.5, 0.0)
+        dt[~fg.any(axis=(1, 2))] = 0.0  # an empty frame says nothing
+        return cls(fg=fg, fg_count=np.maximum(fg.sum(axis=(1, 2)), 1), dt=torch.as_tensor(dt)[:, None])
+
+
 class _Problem:
     """The fixed data of one refinement (normalised units): nodes, weights, optimisation points, camera, masks.
 
@@ -187,7 +204,7 @@ class _Problem:
     the full vertex set is deformed without gradient for the coverage render and the result.
     """
 
-    def __init__(self, cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: np.ndarray,
+    def __init__(self, cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: _Masks,
                  cfg: RefineSettings, seed: int) -> None:
         self.centre = cond.mean(axis=0)
         self.scale = float(np.abs(cond - self.centre).max()) or 1.0
@@ -195,9 +212,8 @@ class _Problem:
         x0 = (init - self.centre) / self.scale  # (T, N, 3)
         self.T, self.N = x0.shape[:2]
         self.faces = np.ascontiguousarray(faces, dtype=np.int64)
-        self.S = masks.shape[-1]
-        self.fg = masks > FOREGROUND_THRESHOLD  # (T, S, S)
-        self.fg_count = np.maximum(self.fg.sum(axis=(1, 2)), 1)
+        self.fg, self.fg_count, self.dt = masks.fg, masks.fg_count, masks.dt
+        self.S = self.fg.shape[-1]
         edges = mesh_edges(self.faces)
         K = max(1, min(cfg.nodes, self.N))
         self.node_idx = _control_nodes(c, K)
@@ -228,11 +244,6 @@ class _Problem:
         self.g0 = self.x0[:, torch.as_tensor(self.node_idx)]  # (T, K, 3) node positions of the start
         self.c0 = self.x0.mean(dim=1)  # (T, 3) centroid of each start frame
         self.refit(x0)
-        # Distance to the mask (0 inside), sampled bilinearly at pixel centres.
-        dt = np.stack([ndimage.distance_transform_edt(~m) for m in self.fg]).astype(np.float32)
-        dt = np.maximum(dt - 0.5, 0.0)
-        dt[~self.fg.any(axis=(1, 2))] = 0.0  # an empty frame says nothing
-        self.dt = torch.as_tensor(dt)[:, None]  # (T, 1, S, S)
 
     def refit(self, x: np.ndarray) -> None:
         """The video's camera and framing for the sequence ``x`` (T, N, 3), as DESIGN.md §3 makes them.
@@ -364,6 +375,7 @@ def refine_sequence(
               for i, (k, n) in enumerate(cfg.coarse)]
     levels.append(replace(cfg, coarse=(), iters_global=0 if levels else cfg.iters_global))
     work = [lv.iters_global + lv.iters for lv in levels]
+    targets = _Masks.of(masks)
     done, iters, first, res = 0, 0, None, None
     for lv, n in zip(levels, work, strict=True):
         budget = None if cfg.max_seconds is None else max(cfg.max_seconds - (time.perf_counter() - t_start), 0.0)
@@ -372,8 +384,8 @@ def refine_sequence(
             if progress is not None:
                 progress((done + f * n) / sum(work))
 
-        res = _refine_level(cond, faces, init if res is None else res.frames, masks, replace(lv, max_seconds=budget),
-                            seed, part)
+        res = _refine_level(cond, faces, init if res is None else res.frames, targets,
+                            replace(lv, max_seconds=budget), seed, part, start_iou=first is None)
         first = res.iou_start if first is None else first
         done += n
         iters += res.iterations
@@ -382,13 +394,14 @@ def refine_sequence(
                         seconds=time.perf_counter() - t_start, losses=res.losses)
 
 
-def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: np.ndarray, cfg: RefineSettings,
-                  seed: int, progress: Any) -> RefineResult:
-    """One embedded-deformation pass of :func:`refine_sequence` with ``cfg.nodes`` control nodes."""
+def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: _Masks, cfg: RefineSettings,
+                  seed: int, progress: Any, start_iou: bool = True) -> RefineResult:
+    """One embedded-deformation pass of :func:`refine_sequence` with ``cfg.nodes`` control nodes
+    (``start_iou=False``: the start's IoU is not rendered, ``iou_start`` is empty)."""
     t_start = time.perf_counter()
     pb = _Problem(cond, faces, init, masks, cfg, seed)
     p = _Params(pb.T, len(pb.node_idx))
-    iou_start = _iou(pb.render(pb.x0.numpy()), pb.fg)
+    iou_start = _iou(pb.render(pb.x0.numpy()), pb.fg) if start_iou else np.zeros(0)
     nbr = torch.as_tensor(pb.nbr)
     e0, e1 = pb.e_local[:, 0], pb.e_local[:, 1]
     fgc = torch.as_tensor(pb.fg_count, dtype=torch.float32)
