@@ -56,7 +56,7 @@ class Housekeeper:
         while not self.stop.is_set():
             if self.settings.run_reaper:
                 try:
-                    reap_abandoned(self.redis, self.settings.preset_queues())
+                    reap_abandoned(self.redis, self.settings.preset_queues(), self.settings.reaper_grace_s)
                 except Exception as exc:  # noqa: BLE001 - Redis down: try again next round
                     log.debug("reaper: %s", exc)
             if time.monotonic() >= next_sweep:

@@ -66,6 +66,11 @@ class QueueSettings(BaseSettings):
     #: ... with SIGALRM blocked, like a long C call that RQ's timeout cannot interrupt (tests only).
     stage_delay_blocks_alarm: bool = False
 
+    @property
+    def reaper_grace_s(self) -> float:
+        """How long after a Redis (re)start the reapers wait: workers have refreshed their jobs by then."""
+        return float(self.heartbeat_ttl_s) + float(self.heartbeat_interval_s)
+
     def queue_name(self, preset: str) -> str:
         return f"{self.queue_prefix}-{preset}"
 
@@ -439,7 +444,7 @@ def _observe(p: Any, name: str, value: float) -> None:
 
 
 # ---------------------------------------------------------------------- liveness
-def reap_abandoned(connection: Any, queue_names: list[str]) -> int:
+def reap_abandoned(connection: Any, queue_names: list[str], grace_s: float = 0.0) -> int:
     """Fail or retry running jobs whose heartbeat expired (their worker died); return how many.
 
     Workers refresh each running job's entry in RQ's StartedJobRegistry every
@@ -447,7 +452,15 @@ def reap_abandoned(connection: Any, queue_names: list[str]) -> int:
     dead worker; RQ's own cleanup then retries the job or moves it to failed, calling
     :func:`on_job_failure` with ``AbandonedJobError``. Safe to call from many processes at once
     (RQ takes a lock).
+
+    Nothing is reaped while the Redis server has been up for less than ``grace_s`` (callers pass one
+    heartbeat TTL plus interval): entries that expired while it was down say nothing yet about their
+    workers, which could not refresh them. Without this, the API's reaper could retry a healthy job
+    between the restart and its worker's next heartbeat (seen in CI: a job finishing during an outage
+    ran twice).
     """
+    if grace_s > 0 and float(connection.info("server").get("uptime_in_seconds", grace_s)) < grace_s:
+        return 0
     from rq.registry import StartedJobRegistry
     from rq.timeouts import TimerDeathPenalty
 

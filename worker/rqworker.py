@@ -123,7 +123,7 @@ class AnimationWorker(SimpleWorker):
                 log.warning("heartbeat failed: %s", exc)
             if time.monotonic() >= next_reap:
                 try:
-                    reap_abandoned(self.connection, self.queue_names())
+                    reap_abandoned(self.connection, self.queue_names(), self.settings.reaper_grace_s)
                 except Exception as exc:  # noqa: BLE001
                     log.warning("reaper failed: %s", exc)
                 next_reap = time.monotonic() + float(self.settings.reaper_interval_s)
