@@ -223,7 +223,8 @@ def small() -> ModelConfig:
             dit_layers=1,
             video_dim=256,
         ),
-        sampler=SamplerConfig(method="euler", steps=13, guidance_scale=2.0, noise_scale=0.5),
+        # guidance 1 and start noise 0.5: the best of a sweep on the 32 validation clips (model card)
+        sampler=SamplerConfig(method="euler", steps=13, guidance_scale=1.0, noise_scale=0.5),
         num_hops=3,
         alpha_hops=0.5,
         min_tokens=256,

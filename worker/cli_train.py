@@ -113,6 +113,9 @@ def dit_cmd(
     init_from: Annotated[str | None, typer.Option(help="warm-start a new run from a bundle's DiT + encoder")] = None,
     minutes: Annotated[float | None, typer.Option(help="stop after this many minutes (resumable)")] = None,
     bf16: bool = False,
+    time_power: Annotated[
+        float, typer.Option(help="flow times u = U(0,1)^p: p > 1 trains more often near the noise end")
+    ] = 1.0,
     seed: int = 0,
     threads: int = 2,
     train_clips: NTrain = None,
@@ -132,6 +135,7 @@ def dit_cmd(
         val_gen_clips=val_gen_clips,
         max_minutes=minutes,
         bf16=bf16,
+        time_power=time_power,
         seed=seed,
         init_from=init_from,
     )
@@ -143,13 +147,16 @@ def bundle_cmd(
     run: RunOpt = Path("runs/small"),
     out: Annotated[Path, typer.Option("-o", "--out")] = Path("model/weights/small.safetensors"),
     fp16: bool = True,
+    dit: Annotated[str, typer.Option(help="which DiT checkpoint: best (lowest validation EucD) or last")] = "best",
 ) -> None:
-    """Write the run's best networks and statistics into one weights file."""
+    """Write the run's best VAE, the chosen DiT + encoder and the statistics into one weights file."""
     import torch
 
     from model.train.pipeline import stage_bundle
 
-    p = stage_bundle(run, out, torch.float16 if fp16 else torch.float32)
+    if dit not in ("best", "last"):
+        raise typer.BadParameter("--dit must be best or last")
+    p = stage_bundle(run, out, torch.float16 if fp16 else torch.float32, dit=dit)
     typer.echo(f"wrote {p} ({p.stat().st_size / 1e6:.1f} MB)")
 
 

@@ -45,6 +45,9 @@ class DiTTrainConfig:
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     p_drop_video: float = 0.1
+    # flow times u = U(0, 1) ** time_power: > 1 puts more steps near the noise end, where only the
+    # video tells the motion apart (the flow loss of the rest is mostly predictable from x0)
+    time_power: float = 1.0
     val_every: int = 250
     val_gen_clips: int = 16
     ckpt_every: int = 50
@@ -53,6 +56,11 @@ class DiTTrainConfig:
     max_minutes: float | None = None  # stop (and checkpoint) after this much wall time in this call
     stop_at_step: int | None = None  # stop (and checkpoint) at this step (an interruption, for tests)
     init_from: str | None = None  # a bundle whose DiT and encoder start a new run (warm start)
+
+
+def flow_times(b: int, tc: DiTTrainConfig, generator: torch.Generator | None = None) -> torch.Tensor:
+    """(B,) flow times u = U(0, 1) ** ``tc.time_power`` (1: uniform, as released)."""
+    return torch.rand(b, generator=generator) ** tc.time_power
 
 
 def dit_step_loss(
@@ -74,7 +82,7 @@ def dit_step_loss(
     if noise is None:
         noise = torch.randn(x_start.shape, generator=generator)
     if u is None:
-        u = torch.rand(b, generator=generator)
+        u = flow_times(b, tc, generator)
     with autocast(tc.bf16):
         tokens = encoder.forward_pooled(pooled)
         out = flow.rf_training_loss(

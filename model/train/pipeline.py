@@ -89,16 +89,16 @@ def stage_dit(run: Path, data: str, tc: DiTTrainConfig, n_train=None, n_val=None
                      run, tc, progress)
 
 
-def stage_bundle(run: Path, out: Path, dtype: torch.dtype = torch.float16) -> Path:
-    """Bundle the run's best VAE, best DiT + encoder and statistics into one weights file."""
+def stage_bundle(run: Path, out: Path, dtype: torch.dtype = torch.float16, dit: str = "best") -> Path:
+    """Bundle the run's best VAE, its best (or ``dit="last"``: last) DiT + encoder and statistics."""
     cfg, enc_cfg = run_config(run)
     vae = load_vae(run, cfg)
-    name = "dit_best.pt" if (run / "dit_best.pt").is_file() else "dit_last.pt"
+    name = "dit_best.pt" if dit == "best" and (run / "dit_best.pt").is_file() else "dit_last.pt"
     st = load_checkpoint(run / name)
     from model.dit import RDMeshDiT
 
-    dit = RDMeshDiT(cfg.dit)
-    dit.load_state_dict(st["dit"])
+    net = RDMeshDiT(cfg.dit)
+    net.load_state_dict(st["dit"])
     encoder = SilhouetteEncoder(enc_cfg)
     encoder.load_state_dict(st["encoder"])
     stats = LatentStats.from_dict(torch.load(str(run / "latents.pt"), weights_only=True)["stats"])
@@ -121,4 +121,4 @@ def stage_bundle(run: Path, out: Path, dtype: torch.dtype = torch.float16) -> Pa
         "dit_train_seconds": last(dit_log, "train").get("elapsed_s"),
         "dit_val": st.get("val"),
     }
-    return save_bundle(out, cfg, vae, dit.eval(), encoder.eval(), stats, dtype=dtype, source=source)
+    return save_bundle(out, cfg, vae, net.eval(), encoder.eval(), stats, dtype=dtype, source=source)

@@ -6,8 +6,16 @@ positions, mixed by a few pre-norm transformer blocks over all tubelets, and pro
 DiT's video width. It is trained together with the DiT (issue 5); the DiT's null condition for
 classifier-free guidance is the all-zero token set, applied after this encoder.
 
+With ``frame_tokens`` the encoder also makes one token per frame from a descriptor of that frame's
+pooled mask: its row and column profiles (the mask's marginals), area, centroid, second moments and
+box, and the centroid / size relative to frame 0. Tubelets blur time over 4 frames and a patch
+embedding must learn to find a centroid; the descriptor hands the subject's travel and coarse
+articulation to the transformer at full frame rate (measured for issue 5: the patch-only encoder
+trained with the DiT left the flow loss with and without the video equal within 0.007).
+
 Shapes: B batch, T frames, S silhouette side, s = S / pool, Lt = T / tubelet time slots,
-Ls = (s / patch)² spatial slots, L = Lt·Ls tokens, W width, V output (video) width.
+Ls = (s / patch)² spatial slots, L = Lt·Ls patch tokens (+ T frame tokens), W width, V output
+(video) width, D = 2s + 14 descriptor features per frame.
 """
 
 from __future__ import annotations
@@ -40,6 +48,7 @@ class SilhouetteEncoderConfig:
     depth: int = 2
     heads: int = 4
     out_dim: int = 256  # V: the DiT's ``video_dim``
+    frame_tokens: bool = False  # one extra token per frame from the frame's mask descriptor
 
     def __post_init__(self) -> None:
         if self.image_size % self.pool or (self.image_size // self.pool) % self.patch:
@@ -65,9 +74,19 @@ class SilhouetteEncoderConfig:
         return (self.pooled_size // self.patch) ** 2
 
     @property
-    def num_tokens(self) -> int:
-        """L = Lt · Ls."""
+    def num_patch_tokens(self) -> int:
+        """Lt · Ls tubelet tokens."""
         return self.time_slots * self.space_slots
+
+    @property
+    def num_tokens(self) -> int:
+        """L: the tubelet tokens, plus T frame tokens with ``frame_tokens``."""
+        return self.num_patch_tokens + (self.frames if self.frame_tokens else 0)
+
+    @property
+    def descriptor_dim(self) -> int:
+        """D: row and column profiles (2s) and 14 scalar features per frame."""
+        return 2 * self.pooled_size + 14
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
@@ -79,8 +98,62 @@ class SilhouetteEncoderConfig:
 
 def silhouette_encoder_config(cfg: ModelConfig, **overrides) -> SilhouetteEncoderConfig:
     """The encoder config matching a model preset (T, S and the DiT's video width)."""
-    base = SilhouetteEncoderConfig(frames=cfg.T, image_size=cfg.image_size, out_dim=cfg.dit.video_dim)
+    base = SilhouetteEncoderConfig(
+        frames=cfg.T, image_size=cfg.image_size, out_dim=cfg.dit.video_dim, frame_tokens=True
+    )
     return dataclasses.replace(base, **overrides)
+
+
+#################################################################################
+#                              Frame descriptors                                #
+#################################################################################
+
+
+def frame_descriptors(pooled: torch.Tensor) -> torch.Tensor:
+    """pooled: (B, T, s, s) masks in [0, 1] -> (B, T, 2s + 14) per-frame descriptors.
+
+    Features (image coordinates in [-1, 1], y down): column profile (s) and row profile (s) as
+    fractions of the side; sqrt of the area fraction; centroid (2); the square roots of the second
+    central moments xx, yy and their correlation (3); the box of pixels above 0.5 (4); centroid and
+    sqrt-area minus frame 0's (3). An empty frame gives zeros for its centroid, moments and box.
+    """
+    b, t, h, w = pooled.shape
+    p = pooled.float()
+    ys = torch.linspace(-1, 1, h, device=p.device)
+    xs = torch.linspace(-1, 1, w, device=p.device)
+    col = p.mean(dim=2)  # (B, T, s): profile over x
+    row = p.mean(dim=3)  # (B, T, s): profile over y
+    mass = p.sum(dim=(2, 3))  # (B, T)
+    safe = mass.clamp_min(1e-6)
+    cx = (col * w * xs).sum(-1) / safe
+    cy = (row * h * ys).sum(-1) / safe
+    sxx = ((col * w * (xs - cx[..., None]) ** 2).sum(-1) / safe).clamp_min(0)
+    syy = ((row * h * (ys - cy[..., None]) ** 2).sum(-1) / safe).clamp_min(0)
+    xy = (p * (xs[None, None, None, :] - cx[..., None, None]) * (ys[None, None, :, None] - cy[..., None, None]))
+    sxy = xy.sum(dim=(2, 3)) / safe
+    corr = sxy / (sxx.sqrt() * syy.sqrt()).clamp_min(1e-6)
+    on = p > 0.5
+    any_x, any_y = on.any(dim=2), on.any(dim=3)  # (B, T, s) columns / rows holding the subject
+
+    def extent(anyv: torch.Tensor, coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        big = torch.full_like(coords, 2.0)
+        lo = torch.where(anyv, coords, big).amin(-1)
+        hi = torch.where(anyv, coords, -big).amax(-1)
+        present = anyv.any(-1)
+        return torch.where(present, lo, 0.0), torch.where(present, hi, 0.0)
+
+    x0, x1 = extent(any_x, xs)
+    y0, y1 = extent(any_y, ys)
+    area = (mass / (h * w)).sqrt()
+    present = (mass > 1e-6).float()
+    cx, cy, corr = cx * present, cy * present, corr * present
+    sxx, syy = sxx.sqrt() * present, syy.sqrt() * present
+    scalars = torch.stack(
+        [area, cx, cy, sxx, syy, corr, x0, x1, y0, y1,
+         cx - cx[:, :1], cy - cy[:, :1], area - area[:, :1], present],
+        dim=-1,
+    )  # (B, T, 14)
+    return torch.cat([col, row, scalars], dim=-1)
 
 
 #################################################################################
@@ -126,6 +199,11 @@ class SilhouetteEncoder(nn.Module):
         self.patch_embed = nn.Linear(cfg.tubelet * cfg.patch * cfg.patch, w)
         self.pos_time = nn.Parameter(torch.zeros(cfg.time_slots, w))
         self.pos_space = nn.Parameter(torch.zeros(cfg.space_slots, w))
+        if cfg.frame_tokens:
+            self.frame_embed = nn.Sequential(
+                nn.Linear(cfg.descriptor_dim, w), nn.GELU(), nn.Linear(w, w)
+            )
+            self.pos_frame = nn.Parameter(torch.zeros(cfg.frames, w))
         self.blocks = nn.ModuleList([EncoderBlock(w, cfg.heads) for _ in range(cfg.depth)])
         self.norm_out = nn.LayerNorm(w)
         self.out_proj = nn.Linear(w, cfg.out_dim)
@@ -141,6 +219,8 @@ class SilhouetteEncoder(nn.Module):
                 nn.init.zeros_(m.bias)
         nn.init.normal_(self.pos_time, std=0.02)
         nn.init.normal_(self.pos_space, std=0.02)
+        if self.cfg.frame_tokens:
+            nn.init.normal_(self.pos_frame, std=0.02)
 
     def pool(self, silhouettes: torch.Tensor) -> torch.Tensor:
         """Area averaging: (B, T, S, S) in [0, 1] -> (B, T, s, s). Exact, so training may cache it."""
@@ -161,14 +241,17 @@ class SilhouetteEncoder(nn.Module):
         g = h // c.patch
         x = pooled.reshape(b, t // c.tubelet, c.tubelet, g, c.patch, g, c.patch)
         x = x.permute(0, 1, 3, 5, 2, 4, 6)  # (B, Lt, g, g, tubelet, p, p)
-        return x.reshape(b, c.num_tokens, c.tubelet * c.patch * c.patch)
+        return x.reshape(b, c.num_patch_tokens, c.tubelet * c.patch * c.patch)
 
     def forward_pooled(self, pooled: torch.Tensor) -> torch.Tensor:
         """pooled: (B, T, s, s) -> (B, L, V)."""
         c = self.cfg
         x = self.patch_embed(self.patchify(pooled))  # (B, L, W)
-        pos = (self.pos_time[:, None, :] + self.pos_space[None, :, :]).reshape(c.num_tokens, c.width)
-        x = x + pos  # (B, L, W)
+        pos = (self.pos_time[:, None, :] + self.pos_space[None, :, :]).reshape(c.num_patch_tokens, c.width)
+        x = x + pos  # (B, Lt·Ls, W)
+        if c.frame_tokens:
+            f = self.frame_embed(frame_descriptors(pooled)) + self.pos_frame  # (B, T, W)
+            x = torch.cat([x, f.to(x.dtype)], dim=1)  # (B, L, W)
         for blk in self.blocks:
             x = blk(x)
         return self.out_proj(self.norm_out(x))  # (B, L, V)
@@ -179,7 +262,7 @@ class SilhouetteEncoder(nn.Module):
 
 
 def SilhouetteEncoder_small() -> SilhouetteEncoder:  # noqa: N802 - preset constructor, DiT style
-    """The encoder of the ``small`` preset: 256 tokens of width 256 from 64 × 128² silhouettes."""
+    """The ``small`` preset's encoder: 320 tokens (256 tubelets, 64 frames) of width 256 from 64 × 128² masks."""
     from model.config import small
 
     return SilhouetteEncoder(silhouette_encoder_config(small()))

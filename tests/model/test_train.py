@@ -221,6 +221,39 @@ def _as_bundle(t):
     return Bundle(t["cfg"], t["vae"], t["dit"], t["enc"], t["stats"], t["enc_cfg"])
 
 
+def test_time_power_draws_more_times_near_the_noise_end():
+    from model.train.dit_trainer import flow_times
+
+    g = torch.Generator().manual_seed(0)
+    u1 = flow_times(20000, DiTTrainConfig(), torch.Generator().manual_seed(0))
+    u2 = flow_times(20000, DiTTrainConfig(time_power=2.0), g)
+    assert float(u2.min()) >= 0 and float(u2.max()) <= 1
+    assert abs(float((u1 < 0.25).float().mean()) - 0.25) < 0.02
+    assert abs(float((u2 < 0.25).float().mean()) - 0.5) < 0.02  # P(U^2 < 1/4) = P(U < 1/2)
+
+
+def test_bundle_stage_takes_the_last_or_the_best_dit(trained, tmp_path):
+    import json
+    import shutil
+
+    from model.train.pipeline import stage_bundle
+
+    t = trained
+    run = tmp_path / "run"
+    shutil.copytree(t["run"], run)
+    (run / "config.json").write_text(json.dumps({"model": t["cfg"].to_dict(),
+                                                 "video": json.loads(t["enc_cfg"].to_json())}))
+    torch.save({"stats": t["stats"].to_dict()}, str(run / "latents.pt"))
+    for which in ("best", "last"):
+        b = load_bundle(stage_bundle(run, tmp_path / f"{which}.safetensors", torch.float32, dit=which))
+        src = json.loads(b.metadata["source"])
+        assert src["dit_checkpoint"] == f"dit_{which}.pt"
+        want = load_checkpoint(run / f"dit_{which}.pt")
+        assert src["dit_step"] == want["step"]
+        for k, v in want["dit"].items():
+            assert torch.equal(b.dit.state_dict()[k], v), (which, k)
+
+
 def test_fp16_bundle_is_half_the_size(trained, tmp_path):
     t = trained
     args = (t["cfg"], t["vae"], t["dit"], t["enc"], t["stats"])

@@ -1,4 +1,5 @@
-"""The built-in silhouette video encoder: shapes, patch layout, exact pooling, init, determinism."""
+"""The built-in silhouette video encoder: shapes, patch layout, frame descriptors, exact pooling, init,
+determinism."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import torch
 
 from model.config import small
 from model.video import SilhouetteEncoder, SilhouetteEncoderConfig, silhouette_encoder_config
+from model.video.silhouette_encoder import frame_descriptors
 
 TINY = SilhouetteEncoderConfig(frames=8, image_size=32, pool=2, patch=4, tubelet=2, width=32, depth=1,
                                heads=2, out_dim=24)
@@ -19,7 +21,7 @@ def test_small_preset_shapes():
     with torch.no_grad():
         out = enc(torch.rand(1, 64, 128, 128))
     assert out.shape == (1, cfg.num_tokens, 256)
-    assert cfg.num_tokens == 16 * 16
+    assert cfg.frame_tokens and cfg.num_tokens == 16 * 16 + 64  # tubelets, then one token per frame
     assert sum(p.numel() for p in enc.parameters()) < 3_000_000  # a small part of the 30 MB budget
 
 
@@ -31,6 +33,41 @@ def test_patchify_puts_a_pixel_in_its_tubelet():
     assert tok.shape == (1, 4 * 16, 2 * 4 * 4)
     nz = torch.nonzero(tok[0])
     assert nz.tolist() == [[2 * 16 + 2 * 4 + 0, 1 * 16 + (9 % 4) * 4 + 2]]
+
+
+def test_frame_descriptors_follow_a_moving_box():
+    x = torch.zeros(1, 3, 16, 16)
+    x[0, 0, 2:6, 4:8] = 1.0  # 4x4 box
+    x[0, 1, 2:6, 8:12] = 1.0  # moved 4 px right
+    # frame 2 empty
+    d = frame_descriptors(x)
+    assert d.shape == (1, 3, 2 * 16 + 14)
+    col, row, sc = d[0, :, :16], d[0, :, 16:32], d[0, :, 32:]
+    assert torch.equal(col[0].nonzero().flatten(), torch.arange(4, 8))
+    assert torch.equal(row[1].nonzero().flatten(), torch.arange(2, 6))
+    step = 2 / 15  # pixel pitch of linspace(-1, 1, 16)
+    torch.testing.assert_close(sc[1, 1] - sc[0, 1], torch.tensor(4 * step))  # centroid x moved
+    torch.testing.assert_close(sc[1, 10], torch.tensor(4 * step))  # relative to frame 0
+    torch.testing.assert_close(sc[0, 0], torch.tensor(0.25))  # sqrt(16 / 256)
+    torch.testing.assert_close(sc[0, 6:10], torch.tensor([-1 + 4 * step, -1 + 7 * step, -1 + 2 * step,
+                                                          -1 + 5 * step]))  # box x0, x1, y0, y1
+    assert float(sc[0, 13]) == 1.0 and float(sc[2, 13]) == 0.0  # presence flag
+    assert torch.equal(sc[2, 1:10], torch.zeros(9))  # empty frame: no centroid, moments or box
+
+
+def test_frame_tokens_see_each_frame():
+    torch.manual_seed(2)
+    cfg = SilhouetteEncoderConfig(**{**TINY.__dict__, "frame_tokens": True})
+    enc = SilhouetteEncoder(cfg).eval()
+    x = torch.zeros(1, 8, 32, 32)
+    x[:, :, 8:16, 8:16] = 1.0
+    y = x.clone()
+    y[0, 3, 8:16, 8:16] = 0.0
+    y[0, 3, 8:16, 12:20] = 1.0  # frame 3 only: the box shifted
+    with torch.no_grad():
+        a, b = enc(x), enc(y)
+    assert a.shape == (1, cfg.num_patch_tokens + 8, 24)
+    assert float((a - b).abs().max()) > 1e-3
 
 
 def test_pool_is_exact_area_average():
