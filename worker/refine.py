@@ -3,7 +3,7 @@
 The deformation is low-dimensional: per-frame rotations and translations of ``K`` control nodes chosen
 by farthest point sampling on the condition mesh, blended to the vertices with smooth weights over
 geodesic (mesh-graph) distance (embedded deformation), coarse to fine (passes with fewer nodes first,
-each from the previous pass's result), a per-frame rigid motion of the whole subject,
+each from the previous pass's result), a per-frame roll and shift of the whole subject in the image plane,
 and one global image similarity (scale, translation) between the camera of DESIGN.md §3 and the video's
 framing, first estimated in closed form from the per-frame bounding boxes.
 
@@ -52,7 +52,13 @@ class RefineSettings:
     iters: int = 160  # second stage: everything
     lr_rot: float = 0.03  # rad per step (Adam)
     lr_trans: float = 0.01  # normalised units per step
-    lr_global_rot: float = 0.05  # the per-frame rigid motion of the whole subject
+    # The rigid motion of the whole subject: a per-frame roll about the camera axis (the silhouettes see it)
+    # and one rotation for the clip, off (lr 0): the mesh's frame is the video's up to ``view``, and a free
+    # rotation turned subjects to fit outlines at the cost of 3D. On 16 engine clips (real train-assets,
+    # `rdmesh data generate --count 16 --seed 7 --real-share 1.0`), `fast` from the static mesh (static EucD
+    # 0.184): EucD 0.226 / IoU 0.800 with both free, 0.156 / 0.814 with the roll only.
+    lr_global_rot: float = 0.0
+    lr_global_roll: float = 0.05
     lr_global_trans: float = 0.04
     w_out: float = 1.0
     w_cov: float = 1.0
@@ -408,7 +414,8 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
     ns2 = pb.node_spacing ** 2
     total = cfg.iters_global + cfg.iters
     opt = torch.optim.Adam([
-        {"params": [p.g_rot, p.g_roll], "lr": cfg.lr_global_rot},
+        {"params": [p.g_rot], "lr": cfg.lr_global_rot},
+        {"params": [p.g_roll], "lr": cfg.lr_global_roll},
         {"params": [p.g_shift], "lr": cfg.lr_global_trans},
         {"params": [p.rot], "lr": 0.0},
         {"params": [p.trans], "lr": 0.0},
@@ -418,8 +425,8 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
     it = 0
     for it in range(total):
         if it == cfg.iters_global:  # second stage: the nodes move too
-            opt.param_groups[2]["lr"] = cfg.lr_rot
-            opt.param_groups[3]["lr"] = cfg.lr_trans
+            opt.param_groups[3]["lr"] = cfg.lr_rot
+            opt.param_groups[4]["lr"] = cfg.lr_trans
         covered = None
         if it % cfg.cover_every == 0:  # refit camera and framing; which mask pixels the mesh misses
             with torch.no_grad():

@@ -106,6 +106,31 @@ def test_coarse_to_fine_passes_chain(scene) -> None:
     assert res.iou_end.mean() > res.iou_start.mean() + 0.2, (res.iou_start.mean(), res.iou_end.mean())
 
 
+def _rot_y(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    return np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+
+
+def test_the_clip_rotation_is_off_unless_asked(scene) -> None:
+    """The mesh's frame is the video's (up to ``view``): by default refinement does not turn the subject in
+    depth to fit an outline (a free rotation cost 3D accuracy, docs/refine.md). Asked for, it does."""
+    cond, faces = scene["cond"], scene["faces"]
+    turned = cond @ _rot_y(50.0).T  # the bar turned away in depth: shorter from the front
+    masks = render_framed_silhouettes(np.repeat(cond[None], T, axis=0), faces, S).masks
+    start = np.repeat(turned[None], T, axis=0)
+    rigid = {"iters": 0, "coarse": (), "iters_global": 60, "samples": 400, "edge_subset": 200}
+
+    def depth_extent(x: np.ndarray) -> float:
+        return float(np.ptp(x[..., 2], axis=-1).mean())
+
+    default = refine_sequence(turned, faces, start, masks, settings("fast", **rigid), seed=0)
+    assert settings("fast").lr_global_rot == 0.0 and settings("full").lr_global_rot == 0.0
+    assert abs(depth_extent(default.frames) - depth_extent(start)) < 1e-6  # rolls and shifts only
+    free = refine_sequence(turned, faces, start, masks, settings("fast", lr_global_rot=0.05, **rigid), seed=0)
+    assert depth_extent(free.frames) < 0.85 * depth_extent(start)  # turned back towards the masks' pose
+    assert free.iou_end.mean() > default.iou_end.mean() + 0.1, (free.iou_end.mean(), default.iou_end.mean())
+
+
 def test_job_step_keeps_the_better_start_and_falls_back(scene) -> None:
     cond, faces, seq, masks = scene["cond"], scene["faces"], scene["seq"], scene["masks"]
     static = np.repeat(cond[None], T, axis=0)
