@@ -1,0 +1,93 @@
+"""Refinement settings against ground truth, without the model: how docs/refine.md's variants were chosen.
+
+Every clip is refined from its static condition mesh onto silhouettes rendered from its ground truth
+(the training-data recipe, DESIGN.md §3), so the figures measure the refinement alone. Clips are either
+folders in the dev-clip format (``gt.npz``) or a ``rdmesh data generate`` dataset (shards); tune on the
+latter (engine clips of real train-assets), report on the former.
+
+    .venv/bin/python bench/refine_sweep.py data/engine16 --mode fast --set lr_global_rot=0.05
+    .venv/bin/python bench/refine_sweep.py ../shared/data/dev --image   # first frame only (pose retargeting)
+
+Prints one line per clip and the mean: EucD, EucD of frame 1, silhouette IoU, edge distortion, seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from model.silhouette import render_framed_silhouettes, silhouette_iou  # noqa: E402
+from model.weld import weld  # noqa: E402
+from worker.refine import edge_distortion, refine_sequence, settings  # noqa: E402
+
+S = 128
+
+
+def clips(root: Path) -> Iterator[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
+    """(name, rest (N, 3), seq (T, N, 3), faces (F, 3)) of every clip under ``root``."""
+    if any(root.glob("shard-*.safetensors")):
+        from model.data.dataset import ShardDataset
+
+        ds = ShardDataset(root)
+        for i in range(len(ds)):
+            it = ds[i]
+            yield (f"{i}:{it['meta'].get('asset', it['meta'].get('family', ''))}", it["cond"].numpy(),
+                   it["seq"].numpy(), it["faces"].numpy())
+        return
+    for d in sorted(p for p in root.iterdir() if (p / "gt.npz").is_file()):
+        g = np.load(d / "gt.npz")
+        yield d.name, g["rest"], g["seq"], g["faces"]
+
+
+def eucd(pred: np.ndarray, gt: np.ndarray, rest: np.ndarray) -> tuple[float, float]:
+    """The paper's EucD (each sequence centred on its own first frame, scale of ``rest``) and its frame 1."""
+    s = float(np.abs(rest - rest.mean(axis=0)).max())
+    d = np.linalg.norm((pred - pred[0].mean(axis=0)) / s - (gt - gt[0].mean(axis=0)) / s, axis=-1)
+    return float(d.mean()), float(d[0].mean())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("clips", type=Path)
+    ap.add_argument("--mode", default="fast", choices=["fast", "full"])
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a RefineSettings field (Python literal), repeatable")
+    ap.add_argument("--image", action="store_true", help="the first frame only")
+    ap.add_argument("--limit", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    over = {k: ast.literal_eval(v) for k, v in (s.split("=", 1) for s in a.set)}
+    cfg = settings(a.mode, **over)
+    rows = []
+    for n, (name, rest, seq, faces) in enumerate(clips(a.clips)):
+        if a.limit is not None and n >= a.limit:
+            break
+        rest, seq = np.asarray(rest, np.float64), np.asarray(seq, np.float64)[:1 if a.image else None]
+        masks = render_framed_silhouettes(seq, faces, S).masks
+        wv, wf, inv = weld(rest, faces)  # what the pipeline refines: the welded mesh
+        t0 = time.perf_counter()
+        res = refine_sequence(wv, wf, np.repeat(wv[None], len(seq), axis=0), masks, cfg, seed=0)
+        secs = time.perf_counter() - t0
+        iou = float(silhouette_iou(render_framed_silhouettes(res.frames, wf, S).masks, masks).mean())
+        e, e1 = eucd(res.frames[:, inv], seq, rest)
+        e_static, _ = eucd(np.repeat(rest[None], len(seq), axis=0), seq, rest)
+        rows.append((e_static, e, e1, iou, edge_distortion(res.frames, wv, wf), secs))
+        print(f"{name[:28]:28s} static {e_static:.3f}  EucD {e:.3f}  frame1 {e1:.3f}  IoU {iou:.3f}  "
+              f"edge {rows[-1][4]:.3f}  {secs:.1f} s", flush=True)
+    m = np.mean(rows, axis=0)
+    print(f"{'MEAN ' + a.mode + ' ' + str(over):28s} static {m[0]:.3f}  EucD {m[1]:.3f}  frame1 {m[2]:.3f}  "
+          f"IoU {m[3]:.3f}  edge {m[4]:.3f}  {m[5]:.1f} s")
+
+
+if __name__ == "__main__":
+    main()
