@@ -8,6 +8,13 @@ ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 ARG NODE_IMAGE=node:20-bookworm-slim
 
 # The try-it page's three.js, from the npm lock file (served by the API; no CDN at run time).
+# Where things live inside the image (build settings, not host paths): the virtual environment, the
+# mount point of the storage volume (docker/compose.yaml mounts it there and sets RDMESH_STORAGE_ROOT to
+# its storage/ folder), and the scratch directory that compose mounts as a tmpfs.
+ARG VENV_DIR=/opt/venv
+ARG DATA_DIR=/data
+ARG SCRATCH_DIR=/tmp
+
 FROM ${NODE_IMAGE} AS web
 WORKDIR /src/web
 COPY web/package.json web/package-lock.json web/install.mjs ./
@@ -25,29 +32,33 @@ COPY worker ./worker
 COPY service ./service
 # the vendored three.js joins the page before install: both ship as the service package's data
 COPY --from=web /src/service/static/vendor ./service/static/vendor
-RUN python -m venv /opt/venv \
+ARG VENV_DIR
+RUN python -m venv "$VENV_DIR" \
  && if [ -n "$TORCH_INDEX_URL" ]; then \
-      /opt/venv/bin/pip install --index-url "$TORCH_INDEX_URL" "torch==2.13.0"; \
+      "$VENV_DIR/bin/pip" install --index-url "$TORCH_INDEX_URL" "torch==2.13.0"; \
     fi \
- && /opt/venv/bin/pip install ".[service]"
+ && "$VENV_DIR/bin/pip" install ".[service]"
 
 FROM ${PYTHON_IMAGE} AS runtime
-ENV PATH=/opt/venv/bin:$PATH \
+ARG VENV_DIR
+ARG DATA_DIR
+ARG SCRATCH_DIR
+ENV PATH=${VENV_DIR}/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
-    HOME=/tmp \
-    XDG_CACHE_HOME=/tmp/.cache \
-    NUMBA_CACHE_DIR=/tmp/numba-cache \
-    RDMESH_STORAGE_ROOT=/data/storage \
-    RDMESH_HEALTH_FILE=/tmp/rdmesh-worker.alive
-COPY --from=build /opt/venv /opt/venv
-# A named volume mounted on /data starts as a copy of this directory, owned by the service user.
+    HOME=${SCRATCH_DIR} \
+    XDG_CACHE_HOME=${SCRATCH_DIR}/.cache \
+    NUMBA_CACHE_DIR=${SCRATCH_DIR}/numba-cache \
+    RDMESH_STORAGE_ROOT=${DATA_DIR}/storage \
+    RDMESH_HEALTH_FILE=${SCRATCH_DIR}/rdmesh-worker.alive
+COPY --from=build ${VENV_DIR} ${VENV_DIR}
+# A named volume mounted on DATA_DIR starts as a copy of this directory, owned by the service user.
 RUN groupadd --gid 10001 rdmesh \
  && useradd --uid 10001 --gid 10001 --no-create-home --shell /usr/sbin/nologin rdmesh \
- && mkdir -p /data/storage \
- && chown -R 10001:10001 /data
+ && mkdir -p "$DATA_DIR/storage" \
+ && chown -R 10001:10001 "$DATA_DIR"
 USER 10001:10001
-WORKDIR /data
+WORKDIR ${DATA_DIR}
 EXPOSE 8000
 HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 \
   CMD ["python", "-c", "import urllib.request as u; u.urlopen('http://127.0.0.1:8000/healthz', timeout=2)"]

@@ -2,12 +2,12 @@
 
 Layout (DESIGN.md §6)::
 
-    <root>/jobs/<id>/job.json        the job's manifest, written once by the API before it is queued
-    <root>/jobs/<id>/input/          mesh.glb|mesh.gltf and video.mp4|.mkv|.gif|.png|.jpg|.webp (sniffed names)
-    <root>/jobs/<id>/work/<attempt>/ what one attempt writes while it runs (never served)
-    <root>/jobs/<id>/output/         animation.glb, posed.glb (images), preview.mp4, report.json, moved in by rename
-    <root>/jobs/<id>/status.json     the terminal state, written by the worker (a durable copy of Redis)
-    <root>/uploads/<token>/          uploads being received, renamed to ``jobs/<id>/input`` when accepted
+    <root>/jobs/<id>/job.json          the job's manifest, written once by the API before it is queued
+    <root>/jobs/<id>/input/            mesh.glb|mesh.gltf and video.mp4|.mkv|.gif|.png|.jpg|.webp (sniffed names)
+    <root>/jobs/<id>/{work}/<attempt>/ what one attempt writes while it runs (never served)
+    <root>/jobs/<id>/output/           animation.glb, posed.glb (images), preview.mp4, report.json, moved in by rename
+    <root>/jobs/<id>/status.json       the terminal state, written by the worker (a durable copy of Redis)
+    <root>/uploads/<token>/            uploads being received, renamed to ``jobs/<id>/input`` when accepted
 
 Every file a reader may see is written to a temporary name and renamed over the final one
 (``os.replace`` is atomic on one filesystem), so a half-written result is never served and a retry
