@@ -26,6 +26,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from model.silhouette import render_framed_silhouettes, silhouette_iou  # noqa: E402
+from model.train.metrics import eucd_per_frame  # noqa: E402
 from model.weld import weld  # noqa: E402
 from worker.refine import edge_distortion, refine_sequence, settings  # noqa: E402
 
@@ -49,10 +50,9 @@ def clips(root: Path) -> Iterator[tuple[str, np.ndarray, np.ndarray, np.ndarray]
 
 
 def eucd(pred: np.ndarray, gt: np.ndarray, rest: np.ndarray) -> tuple[float, float]:
-    """The paper's EucD (each sequence centred on its own first frame, scale of ``rest``) and its frame 1."""
-    s = float(np.abs(rest - rest.mean(axis=0)).max())
-    d = np.linalg.norm((pred - pred[0].mean(axis=0)) / s - (gt - gt[0].mean(axis=0)) / s, axis=-1)
-    return float(d.mean()), float(d[0].mean())
+    """The paper's EucD over all frames and of frame 1 (:func:`model.train.metrics.eucd_per_frame`)."""
+    per = eucd_per_frame(*(torch.as_tensor(np.asarray(x, np.float64))[None] for x in (pred, gt, rest)))[0]
+    return float(per.mean()), float(per[0])
 
 
 def main() -> None:
