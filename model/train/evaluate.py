@@ -1,8 +1,11 @@
 """Held-out evaluation of a bundle (issue 5's acceptance figures), all EucD as :mod:`model.train.metrics`.
 
-* ``vae_recon_eucd``: VAE reconstruction (posterior means) of the ground-truth motion;
+* ``vae_recon_eucd``: VAE reconstruction (posterior means) of the ground-truth motion, and
+  ``vae_recon_first_frame_eucd`` its frame 0 (what the jump latent can carry at best);
 * ``gen_eucd``: generation from the silhouette video (CFG, the preset's sampler and step count);
-* ``gen_first_frame_eucd``: frame 0 of the generation (the pose rectification);
+* ``gen_first_frame_eucd``: frame 0 of the generation (the pose rectification), and
+  ``gen_jump_alignment`` the mean cosine between the generated and the true jump offset
+  (:func:`~model.train.metrics.jump_alignment`: 0 when the predicted jump is unrelated to the true one);
 * ``static_eucd``: the condition mesh repeated, and ``gen_over_static`` the ratio of the two.
 """
 
@@ -17,7 +20,7 @@ from tqdm import tqdm
 from model.train.bundle import Bundle
 from model.train.data import PreparedClip, collate
 from model.train.generate import generate
-from model.train.metrics import eucd, first_frame_eucd, static_baseline
+from model.train.metrics import eucd, first_frame_eucd, jump_alignment, static_baseline
 from model.train.vae_trainer import reconstruct
 
 
@@ -35,28 +38,34 @@ def evaluate_bundle(
 ) -> dict[str, float]:
     """Mean figures over ``clips`` (and the wall time)."""
     cfg = bundle.config
-    rec, gen, first, static, first_static = [], [], [], [], []
+    rec, rec1, gen, first, align, static, first_static = [], [], [], [], [], [], []
     t0 = time.perf_counter()
     for i in tqdm(range(0, len(clips), batch_size), desc="eval", disable=not progress):
         b = collate(clips[i : i + batch_size])
         m = b.valid_mask
-        rec.append(eucd(reconstruct(bundle.vae, cfg, b), b.seq, b.cond, m))
+        r = reconstruct(bundle.vae, cfg, b)
+        rec.append(eucd(r, b.seq, b.cond, m))
+        rec1.append(first_frame_eucd(r, b.seq, b.cond, m))
         tokens = bundle.video_encoder.forward_pooled(b.pooled)
         pred = generate(cfg, bundle.vae, bundle.dit, bundle.video_encoder, bundle.stats, b.cond, m, b.graph,
                         tokens, steps=steps, guidance_scale=guidance_scale, seed=seed + i,
                         noise_scale=noise_scale)
         gen.append(eucd(pred, b.seq, b.cond, m))
         first.append(first_frame_eucd(pred, b.seq, b.cond, m))
+        align.append(jump_alignment(pred, b.seq, b.cond, m))
         stat = static_baseline(b.cond, cfg.T)
         static.append(eucd(stat, b.seq, b.cond, m))
         first_static.append(first_frame_eucd(stat, b.seq, b.cond, m))
     cat = {k: torch.cat(v) for k, v in
-           dict(rec=rec, gen=gen, first=first, static=static, first_static=first_static).items()}
+           dict(rec=rec, rec1=rec1, gen=gen, first=first, align=align, static=static,
+                first_static=first_static).items()}
     res = {
         "clips": len(clips),
         "vae_recon_eucd": float(cat["rec"].mean()),
+        "vae_recon_first_frame_eucd": float(cat["rec1"].mean()),
         "gen_eucd": float(cat["gen"].mean()),
         "gen_first_frame_eucd": float(cat["first"].mean()),
+        "gen_jump_alignment": float(cat["align"].mean()),
         "static_eucd": float(cat["static"].mean()),
         "static_first_frame_eucd": float(cat["first_static"].mean()),
         "seconds": round(time.perf_counter() - t0, 1),

@@ -59,6 +59,24 @@ def first_frame_eucd(
     return eucd_per_frame(pred[:, :1], target[:, :1], cond, valid_mask)[:, 0]
 
 
+def jump_alignment(
+    pred: torch.Tensor, target: torch.Tensor, cond: torch.Tensor, valid_mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """(B,) cosine between the predicted and the true jump offset, frame 0 minus the condition mesh, each pose
+    centred on its own (valid) centroid as EucD centres them: 1 is the true direction, 0 a jump unrelated to it
+    (then any step along it costs EucD), −1 the opposite. A zero jump on either side gives 0."""
+    m = _mask(cond, valid_mask)[..., None]  # (B, N, 1)
+
+    def centred(x: torch.Tensor) -> torch.Tensor:
+        return (x - (x * m).sum(1, keepdim=True) / m.sum(1, keepdim=True)) * m
+
+    c = centred(cond)
+    jp, jt = centred(pred[:, 0]) - c, centred(target[:, 0]) - c
+    num = (jp * jt).sum((1, 2))
+    den = jp.norm(dim=(1, 2)) * jt.norm(dim=(1, 2))
+    return torch.where(den > 0, num / den.clamp_min(1e-30), torch.zeros_like(num))
+
+
 def static_baseline(cond: torch.Tensor, frames: int) -> torch.Tensor:
     """The condition mesh repeated: (B, N, 3) -> (B, T, N, 3)."""
     return cond[:, None].expand(-1, frames, -1, -1)

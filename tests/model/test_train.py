@@ -79,6 +79,20 @@ def test_eucd_is_the_mean_distance_over_the_condition_scale():
     assert float(metrics.first_frame_eucd(pred, seq, cond).abs().max()) < 1e-12
 
 
+def test_jump_alignment_reads_the_direction_of_the_jump():
+    cond, seq = _seq(4)
+    shift = torch.tensor([0.5, 0.0, 0.0], dtype=seq.dtype)  # a translation changes nothing
+    assert torch.allclose(metrics.jump_alignment(seq + shift, seq, cond), torch.ones(2, dtype=seq.dtype))
+    half = cond[:, None] + 0.5 * (seq - cond[:, None])  # the true jump, halved: still the right direction
+    assert torch.allclose(metrics.jump_alignment(half, seq, cond), torch.ones(2, dtype=seq.dtype))
+    opposite = cond[:, None] - (seq - cond[:, None])
+    assert torch.allclose(metrics.jump_alignment(opposite, seq, cond), -torch.ones(2, dtype=seq.dtype))
+    static = metrics.static_baseline(cond, seq.shape[1])
+    assert float(metrics.jump_alignment(static, seq, cond).abs().max()) == 0.0  # no jump: 0
+    other = cond[:, None] + 0.1 * torch.randn(seq.shape, generator=torch.Generator().manual_seed(9), dtype=seq.dtype)
+    assert float(metrics.jump_alignment(other, seq, cond).abs().max()) < 0.2  # an unrelated jump: near 0
+
+
 def test_eucd_ignores_padded_vertices():
     cond, seq = _seq(2, b=1, n=20)
     pred = seq + 0.05 * torch.randn(seq.shape, generator=torch.Generator().manual_seed(3), dtype=seq.dtype)
@@ -210,8 +224,10 @@ def test_bundle_round_trip_and_deterministic_generation(trained, clips, tmp_path
     torch.testing.assert_close(a, ref, atol=1e-5, rtol=1e-5)
     assert float((a - other).abs().max()) > 0  # the seed matters
     res = evaluate_bundle(b, clips[4:], progress=False)
-    for k in ("vae_recon_eucd", "gen_eucd", "gen_first_frame_eucd", "static_eucd", "gen_over_static"):
+    for k in ("vae_recon_eucd", "vae_recon_first_frame_eucd", "gen_eucd", "gen_first_frame_eucd", "static_eucd",
+              "gen_over_static"):
         assert math.isfinite(res[k]) and res[k] >= 0
+    assert -1.0 <= res["gen_jump_alignment"] <= 1.0
     assert res["clips"] == 2
 
 
