@@ -116,6 +116,9 @@ def dit_cmd(
     time_power: Annotated[
         float, typer.Option(help="flow times u = U(0,1)^p: p > 1 trains more often near the noise end")
     ] = 1.0,
+    jump_weight: Annotated[
+        float, typer.Option(help="weight of the jump channels' flow loss (1: jump + trajectory, as released)")
+    ] = 1.0,
     seed: int = 0,
     threads: int = 2,
     train_clips: NTrain = None,
@@ -136,6 +139,7 @@ def dit_cmd(
         max_minutes=minutes,
         bf16=bf16,
         time_power=time_power,
+        jump_weight=jump_weight,
         seed=seed,
         init_from=init_from,
     )

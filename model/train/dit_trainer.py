@@ -26,7 +26,7 @@ from model.flow import LatentStats
 from model.train.checkpoint import JSONLLogger, last_val_step, load_checkpoint, save_checkpoint
 from model.train.data import PreparedClip, collate
 from model.train.generate import generate
-from model.train.metrics import eucd, first_frame_eucd
+from model.train.metrics import eucd, first_frame_eucd, jump_alignment
 from model.train.schedule import warmup_cosine
 from model.train.vae_trainer import autocast
 from model.vae import RDMeshVAE
@@ -48,6 +48,8 @@ class DiTTrainConfig:
     # flow times u = U(0, 1) ** time_power: > 1 puts more steps near the noise end, where only the
     # video tells the motion apart (the flow loss of the rest is mostly predictable from x0)
     time_power: float = 1.0
+    # weight of the jump channels' flow loss against the trajectory channels' (1: the paper's sum)
+    jump_weight: float = 1.0
     val_every: int = 250
     val_gen_clips: int = 16
     ckpt_every: int = 50
@@ -96,7 +98,10 @@ def dit_step_loss(
             drop_video=drop,
             warped_time_input=True,
         )
-    return {k: v.float().mean() for k, v in out.items()}
+    res = {k: v.float().mean() for k, v in out.items()}
+    if tc.jump_weight != 1.0:
+        res["loss"] = tc.jump_weight * res["mse_x1"] + res["mse_xt"]
+    return res
 
 
 @torch.no_grad()
@@ -115,7 +120,7 @@ def validate_dit(
     dit.eval()
     encoder.eval()
     g = torch.Generator().manual_seed(1234)
-    losses = []
+    losses, jump = [], []
     for i in range(0, len(val_clips), tc.batch_size):
         items = val_clips[i : i + tc.batch_size]
         x = stats.scale(val_latents[i : i + len(items)])
@@ -126,18 +131,21 @@ def validate_dit(
             noise=torch.randn(x.shape, generator=g), u=torch.rand(n, generator=g),
             drop=torch.zeros(n, dtype=torch.bool),
         )
-        losses.append(float(out["loss"]) * n)
-    res = {"flow_loss": sum(losses) / max(1, len(val_clips))}
+        losses.append(float(out["mse_x1"] + out["mse_xt"]) * n)  # unweighted, comparable across runs
+        jump.append(float(out["mse_x1"]) * n)
+    res = {"flow_loss": sum(losses) / max(1, len(val_clips)), "flow_loss_jump": sum(jump) / max(1, len(val_clips))}
     if gen_clips > 0:
-        e, f = [], []
+        e, f, a = [], [], []
         for i in range(0, min(gen_clips, len(val_clips)), 8):
             b = collate(val_clips[i : min(i + 8, gen_clips)])
             pred = generate(cfg, vae, dit, encoder, stats, b.cond, b.valid_mask, b.graph,
                             encoder.forward_pooled(b.pooled), seed=0)
             e.append(eucd(pred, b.seq, b.cond, b.valid_mask))
             f.append(first_frame_eucd(pred, b.seq, b.cond, b.valid_mask))
+            a.append(jump_alignment(pred, b.seq, b.cond, b.valid_mask))
         res["gen_eucd"] = float(torch.cat(e).mean())
         res["gen_first_frame_eucd"] = float(torch.cat(f).mean())
+        res["gen_jump_alignment"] = float(torch.cat(a).mean())
     dit.train()
     encoder.train()
     return res

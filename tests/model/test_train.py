@@ -237,6 +237,26 @@ def _as_bundle(t):
     return Bundle(t["cfg"], t["vae"], t["dit"], t["enc"], t["stats"], t["enc_cfg"])
 
 
+def test_jump_weight_scales_only_the_jump_channels(trained, clips):
+    from model.train.dit_trainer import dit_step_loss
+
+    t = trained
+    x = t["stats"].scale(t["lat"][:3])
+    pooled = torch.stack([c.pooled for c in clips[:3]]).float() / 255.0
+    fixed = dict(noise=torch.randn(x.shape, generator=torch.Generator().manual_seed(0)), u=torch.full((3,), 0.4),
+                 drop=torch.zeros(3, dtype=torch.bool))
+    with torch.no_grad():
+        one = dit_step_loss(t["dit"], t["enc"], t["cfg"], x, pooled, t["tc"], **fixed)
+        three = dit_step_loss(t["dit"], t["enc"], t["cfg"], x, pooled, dataclasses.replace(t["tc"], jump_weight=3.0),
+                              **fixed)
+    torch.testing.assert_close(one["loss"], one["mse_x1"] + one["mse_xt"])
+    torch.testing.assert_close(three["mse_x1"], one["mse_x1"])
+    torch.testing.assert_close(three["loss"], 3.0 * one["mse_x1"] + one["mse_xt"])
+    log = read_jsonl(t["run"] / "dit_log.jsonl")
+    val = [r for r in log if r["kind"] == "val"][-1]
+    assert -1.0 <= val["gen_jump_alignment"] <= 1.0 and 0 < val["flow_loss_jump"] < val["flow_loss"]
+
+
 def test_time_power_draws_more_times_near_the_noise_end():
     from model.train.dit_trainer import flow_times
 
