@@ -258,29 +258,38 @@ def run_window(
         runner = runner or get_runner(params.preset, params.device)
         subject = subject or prepare_subject(mesh, params, warnings)
         cond = subject.vertices if cond is None else cond
-        # A Wan video encoder (official preset) sees the RGB frames with the subject over black.
-        video_kw = {"video_rgb": _over_black(clip.rgb, seg.masks, T)} if cfg.video_encoder == "wan" else {}
-        model_out = runner.animate(
-            cond, subject.faces, sil, steps=params.steps, cfg_scale=params.cfg_scale, seed=params.seed, **video_kw
-        )
+        model_out = run_model(runner, cfg, params, cond, subject.faces, sil, clip.rgb, seg.masks)
         seq_nj = model_out.frames_no_jump[keep]
         seq = model_out.frames[keep] if rectify else seq_nj
 
     with clock.stage("refine", part) as refine_progress:
-        refine_report = None
-        if params.refine != "off":
-            from worker.refine import refine_for_job
-
-            faces, masks = subject.faces, framed.masks[keep]
-            rf = refine_for_job(
-                cond, faces, seq, masks, lambda q: _silhouette_iou(q, faces, masks, S),
-                params.refine, params.refine_start, seed=params.seed, progress=refine_progress,
-            )
-            refine_report = rf.report
-            if rf.frames is not None:
-                seq = rf.frames
+        seq, refine_report = run_refine(params, cond, subject.faces, seq, framed.masks[keep], S, refine_progress)
     return WindowOutput(seq=seq, seq_no_jump=seq_nj, framed=framed, seg=seg, model_out=model_out, keep=keep,
                         runner=runner, subject=subject, refine=refine_report, warnings=warnings)
+
+
+def run_model(runner: Any, cfg: Any, params: AnimateParams, cond: np.ndarray, faces: np.ndarray,
+              sil: np.ndarray, rgb: np.ndarray, masks: np.ndarray) -> Any:
+    """The model stage of a window or an image: ``cond`` (M, 3) animated to follow the framed silhouettes
+    ``sil`` (T, S, S); a Wan video encoder (official preset) sees the RGB frames ``rgb`` with the subject
+    (``masks``, the segmentation's) over black instead. -> the runner's ``ModelOutput``."""
+    video_kw = {"video_rgb": _over_black(rgb, masks, cfg.T)} if cfg.video_encoder == "wan" else {}
+    return runner.animate(cond, faces, sil, steps=params.steps, cfg_scale=params.cfg_scale, seed=params.seed,
+                          **video_kw)
+
+
+def run_refine(params: AnimateParams, cond: np.ndarray, faces: np.ndarray, seq: np.ndarray, masks: np.ndarray,
+               size: int, progress: Callable[[float], None] | None = None) -> tuple[np.ndarray, dict[str, Any] | None]:
+    """The refine stage (``params.refine``): ``seq`` (T, M, 3) pulled onto the framed ``masks`` (T, S, S)
+    -> (the sequence to export, ``report.refine`` or None when off). The model's ``seq`` comes back
+    unchanged when refinement is off or did not raise the IoU."""
+    if params.refine == "off":
+        return seq, None
+    from worker.refine import refine_for_job
+
+    rf = refine_for_job(cond, faces, seq, masks, lambda q: _silhouette_iou(q, faces, masks, size),
+                        params.refine, params.refine_start, seed=params.seed, progress=progress)
+    return (seq if rf.frames is None else rf.frames), rf.report
 
 
 def animate(

@@ -40,6 +40,8 @@ from worker.pipeline import (
     output_report,
     prepare_subject,
     relative_jump,
+    run_model,
+    run_refine,
     write_report,
 )
 
@@ -104,29 +106,12 @@ def animate_image(
         runner = runner or get_runner(params.preset, params.device)
         subject = prepare_subject(mesh, params, warnings)
         faces = subject.faces
-        video_kw = {}
-        if cfg.video_encoder == "wan":
-            from worker.pipeline import _over_black
-
-            video_kw = {"video_rgb": _over_black(clip.rgb, seg.masks, T)}
-        model_out = runner.animate(
-            subject.vertices, faces, sil, steps=params.steps, cfg_scale=params.cfg_scale, seed=params.seed, **video_kw
-        )
+        model_out = run_model(runner, cfg, params, subject.vertices, faces, sil, clip.rgb, seg.masks)
         posed_view = model_out.frames[:1]  # (1, M, 3): the rectified pose
 
-    with clock.stage("refine") as refine_progress:
-        refine_report = None
-        if params.refine != "off":
-            from worker.refine import refine_for_job
-
-            rf = refine_for_job(
-                subject.vertices, faces, posed_view, framed.masks,
-                lambda q: _silhouette_iou(q, faces, framed.masks, S),
-                params.refine, params.refine_start, seed=params.seed, progress=refine_progress,
-            )
-            refine_report = rf.report
-            if rf.frames is not None:
-                posed_view = rf.frames[:1]
+    with clock.stage("refine") as refine_progress:  # that one frame onto the image's silhouette
+        posed_view, refine_report = run_refine(params, subject.vertices, faces, posed_view, framed.masks, S,
+                                               refine_progress)
 
     with clock.stage("export"):
         times, ease = transition_weights(params.transition)
