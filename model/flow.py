@@ -106,6 +106,7 @@ def rf_training_loss(
     drop_video: torch.Tensor | None = None,
     warped_time_input: bool = False,
     generator: torch.Generator | None = None,
+    jump_weight: float = 1.0,
 ) -> dict[str, torch.Tensor]:
     """Rectified-flow loss on the jump and trajectory channels (x0 is given, never supervised).
 
@@ -114,7 +115,7 @@ def rf_training_loss(
     ``s = cosmap(u)`` and the clean x0 channels; the network sees time ``u`` as released, or ``s`` with
     ``warped_time_input`` (consistent with the sampler's grid). ``drop_video`` (B,) bool zeroes those
     samples' video features (the CFG null condition). Returns per-sample ``mse_x1``, ``mse_xt``,
-    ``loss`` (B,); average ``loss`` over the batch to train.
+    ``loss = jump_weight · mse_x1 + mse_xt`` (B,; 1: the released sum); average ``loss`` over the batch to train.
     """
     b = x_start.shape[0]
     L, L1 = latent_dim, latent_dim_x1
@@ -132,7 +133,7 @@ def rf_training_loss(
     target = x_start - noise
     mse_x1 = ((pred[..., L : L + L1] - target[..., L : L + L1]) ** 2).mean(dim=(1, 2))
     mse_xt = ((pred[..., -L:] - target[..., -L:]) ** 2).mean(dim=(1, 2))
-    return {"mse_x1": mse_x1, "mse_xt": mse_xt, "loss": mse_x1 + mse_xt}
+    return {"mse_x1": mse_x1, "mse_xt": mse_xt, "loss": jump_weight * mse_x1 + mse_xt}
 
 
 #################################################################################

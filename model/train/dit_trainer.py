@@ -97,11 +97,9 @@ def dit_step_loss(
             u=u,
             drop_video=drop,
             warped_time_input=True,
+            jump_weight=tc.jump_weight,
         )
-    res = {k: v.float().mean() for k, v in out.items()}
-    if tc.jump_weight != 1.0:
-        res["loss"] = tc.jump_weight * res["mse_x1"] + res["mse_xt"]
-    return res
+    return {k: v.float().mean() for k, v in out.items()}
 
 
 @torch.no_grad()

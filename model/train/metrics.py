@@ -65,10 +65,10 @@ def jump_alignment(
     """(B,) cosine between the predicted and the true jump offset, frame 0 minus the condition mesh, each pose
     centred on its own (valid) centroid as EucD centres them: 1 is the true direction, 0 a jump unrelated to it
     (then any step along it costs EucD), −1 the opposite. A zero jump on either side gives 0."""
-    m = _mask(cond, valid_mask)[..., None]  # (B, N, 1)
+    m = _mask(cond, valid_mask)
 
-    def centred(x: torch.Tensor) -> torch.Tensor:
-        return (x - (x * m).sum(1, keepdim=True) / m.sum(1, keepdim=True)) * m
+    def centred(pose: torch.Tensor) -> torch.Tensor:  # (B, N, 3), padded vertices zeroed
+        return _centre_first_frame(pose[:, None], m)[:, 0] * m[..., None]
 
     c = centred(cond)
     jp, jt = centred(pred[:, 0]) - c, centred(target[:, 0]) - c
