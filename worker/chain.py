@@ -6,8 +6,11 @@ with pose rectification as for one window. Every next window is animated from th
 previous one at the first shared frame: its condition pose is the pose the animation already has
 there, so the jump offset the model predicts (reported as ``windows[k].jump_offset``, relative to the
 mesh's size) should be near zero, and the model still rectifies whatever the previous window got
-wrong. Over the shared frames the result fades from one window to the next (raised cosine), which
-absorbs the jump the model does predict.
+wrong. Each next window is first translated as a whole so that its shared frames' mean position is
+the previous window's (the framing rule fixes the subject only up to translation, and a window
+refined on its own silhouettes may place it elsewhere; ``windows[k].shift`` reports that translation
+relative to the mesh's size). Over the shared frames the result then fades from one window to the
+next (raised cosine), which absorbs the jump the model does predict.
 
 Why the jump is applied rather than forced to zero: forcing it (the model's trajectories from the
 condition pose) makes the windows meet exactly, but then every window's error is carried into the
@@ -131,12 +134,13 @@ def animate_chained(
             pin = pinned_segmentation(win.seg, params)
             first = {"width": int(clip.rgb.shape[2]), "height": int(clip.rgb.shape[1]), "fps": clip.fps,
                      "segmentation": win.seg.method}
-        stitch.add(w, win.seq.astype(np.float32))
+        shift = stitch.add(w, win.seq.astype(np.float32), align=True)
         times[w.start : w.stop] = clip.times
         bounds = union_bounds(bounds, mask_bounds(win.seg.masks))
         areas += [float(a) for a in win.seg.area]
         warnings += [f"window {w.index + 1}/{L}: {m}" for m in win.warnings]
         entries.append(_window_entry(w, clip, win, clock.timings, before, time.perf_counter() - t0))
+        entries[-1]["shift"] = relative_jump(shift[None].astype(np.float64), subject.vertices)
         if pending is not None:
             pw, pmasks = pending
             finish(pw, pmasks, w.start + (w.overlap + 1) // 2)

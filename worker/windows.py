@@ -88,20 +88,33 @@ class Stitcher:
         self.seq = np.zeros((n, m, 3), dtype=np.float32)
         self.written = 0  # frames 0..written-1 hold values
 
-    def add(self, window: Window, frames: np.ndarray) -> None:
+    def add(self, window: Window, frames: np.ndarray, align: bool = False) -> np.ndarray:
         """Write ``frames`` (window.frames, M, 3) of ``window``; its first ``window.overlap`` frames are
-        blended with what the previous window wrote there."""
+        blended with what the previous window wrote there. Returns the translation (3,) applied.
+
+        ``align``: first translate the whole window so that its shared frames' mean position is the
+        previous window's there. The framing rule fixes a video's subject only up to translation and
+        scale, so two windows animated (or refined) independently may place the subject differently;
+        a cross-fade between two placements drags every frame of the earlier window's union box (and
+        the motion) sideways. One translation for the window leaves its own silhouettes unchanged.
+        """
         if frames.shape[0] != window.frames or frames.shape[1:] != self.seq.shape[1:]:
             raise ValueError(f"window {window.index}: frames {frames.shape}, expected ({window.frames}, ...)")
         o = window.overlap
         if window.start + o != self.written and not (window.index == 0 and self.written == 0):
             raise ValueError(f"window {window.index} starts at {window.start}; {self.written} frames written")
+        shift = np.zeros(3, dtype=np.float32)
+        if align and o:
+            shift = (self.seq[window.start : window.start + o].mean(axis=(0, 1))
+                     - frames[:o].mean(axis=(0, 1))).astype(np.float32)
+            frames = frames + shift
         if o:
             w = crossfade_weights(o).astype(np.float32)[:, None, None]
             prev = self.seq[window.start : window.start + o]
             self.seq[window.start : window.start + o] = (1.0 - w) * prev + w * frames[:o]
         self.seq[window.start + o : window.stop] = frames[o:]
         self.written = window.stop
+        return shift
 
 
 def seam_velocity(seq: np.ndarray, windows: list[Window]) -> tuple[float, list[dict[str, float]]]:

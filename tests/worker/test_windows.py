@@ -75,6 +75,23 @@ def test_stitcher_blends_overlaps_and_keeps_pure_frames() -> None:
         Stitcher(40, 5).add(plan[1], parts[1])
 
 
+def test_stitcher_aligns_a_window_placed_elsewhere() -> None:
+    """A window whose subject is the same motion translated as a whole (what refining a window on its own
+    framed silhouettes can give) is moved back before the blend: the result is the motion itself, and the
+    returned shift is the translation undone. Without ``align`` the cross-fade drags the subject across."""
+    plan = plan_windows(40, 16, 4)
+    rng = np.random.default_rng(1)
+    motion = np.cumsum(rng.normal(scale=0.05, size=(40, 5, 3)), axis=0).astype(np.float32)
+    offset = np.array([0.7, -0.3, 0.2], dtype=np.float32)
+    aligned, plain = Stitcher(40, 5), Stitcher(40, 5)
+    for w in plan:
+        part = motion[w.start : w.stop] + (offset * w.index)
+        shift = aligned.add(w, part, align=True)
+        np.testing.assert_allclose(shift, -offset * w.index if w.index else 0.0, atol=1e-5)
+        plain.add(w, part)
+    np.testing.assert_allclose(aligned.seq, motion, atol=1e-5)
+    assert np.abs(plain.seq - motion).max() > 0.5
+
 # ---------------------------------------------------------------------- seam figures
 def _windows_of(seq_parts: list[np.ndarray], plan: list[Window]) -> np.ndarray:
     st = Stitcher(plan[-1].stop, seq_parts[0].shape[1])
