@@ -263,7 +263,8 @@ def run_window(
         seq = model_out.frames[keep] if rectify else seq_nj
 
     with clock.stage("refine", part) as refine_progress:
-        seq, refine_report = run_refine(params, cond, subject.faces, seq, framed.masks[keep], S, refine_progress)
+        seq, refine_report = run_refine(params, cond, subject.faces, seq, framed.masks[keep], S, refine_progress,
+                                        rest=subject.vertices)
     return WindowOutput(seq=seq, seq_no_jump=seq_nj, framed=framed, seg=seg, model_out=model_out, keep=keep,
                         runner=runner, subject=subject, refine=refine_report, warnings=warnings)
 
@@ -279,16 +280,18 @@ def run_model(runner: Any, cfg: Any, params: AnimateParams, cond: np.ndarray, fa
 
 
 def run_refine(params: AnimateParams, cond: np.ndarray, faces: np.ndarray, seq: np.ndarray, masks: np.ndarray,
-               size: int, progress: Callable[[float], None] | None = None) -> tuple[np.ndarray, dict[str, Any] | None]:
+               size: int, progress: Callable[[float], None] | None = None, *,
+               rest: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any] | None]:
     """The refine stage (``params.refine``): ``seq`` (T, M, 3) pulled onto the framed ``masks`` (T, S, S)
     -> (the sequence to export, ``report.refine`` or None when off). The model's ``seq`` comes back
-    unchanged when refinement is off or did not raise the IoU."""
+    unchanged when refinement is off or did not raise the IoU. ``rest``: the shape rigidity keeps
+    (default ``cond``; a chained window passes the user's mesh)."""
     if params.refine == "off":
         return seq, None
     from worker.refine import refine_for_job
 
     rf = refine_for_job(cond, faces, seq, masks, lambda q: _silhouette_iou(q, faces, masks, size),
-                        params.refine, params.refine_start, seed=params.seed, progress=progress)
+                        params.refine, params.refine_start, rest=rest, seed=params.seed, progress=progress)
     return (seq if rf.frames is None else rf.frames), rf.report
 
 

@@ -504,6 +504,7 @@ def refine_for_job(
     mode: str | RefineSettings,
     start: str = "auto",
     *,
+    rest: np.ndarray | None = None,
     seed: int = 0,
     progress: Any = None,
 ) -> JobRefinement:
@@ -514,6 +515,9 @@ def refine_for_job(
     the job's own per-frame silhouette IoU (T,). ``start``: ``"model"``, ``"static"`` (the condition mesh
     at every frame) or ``"auto"`` (whichever of the two has the higher mean IoU). The refined sequence
     is kept only when its mean IoU is at least the model's; otherwise the model's output stays.
+    ``rest`` (N, 3): the shape the rigidity terms keep and the edge distortion is measured against
+    (default ``cond``). A chained window is conditioned on the previous window's pose but keeps the
+    user's mesh as its rest shape, so the distortion of one window is not carried into the next.
     """
     t0 = time.perf_counter()
     iou_model = np.asarray(iou_fn(model_seq), dtype=np.float64)
@@ -522,7 +526,8 @@ def refine_for_job(
     better = "static" if iou_static.mean() > iou_model.mean() else "model"
     chosen = better if start == "auto" else start
     init = static if chosen == "static" else np.asarray(model_seq, dtype=np.float64)
-    res = refine_sequence(cond, faces, init, masks, mode, seed=seed, progress=progress)
+    rest = np.asarray(cond if rest is None else rest, dtype=np.float64)
+    res = refine_sequence(rest, faces, init, masks, mode, seed=seed, progress=progress)
     iou_after = np.asarray(iou_fn(res.frames), dtype=np.float64)
     used = bool(iou_after.mean() >= iou_model.mean())
     report = {
@@ -534,8 +539,8 @@ def refine_for_job(
         "silhouette_iou_before": _per_frame(iou_model),
         "silhouette_iou_after": _per_frame(iou_after),
         "start_iou": {"model": float(iou_model.mean()), "static": float(iou_static.mean())},
-        "edge_distortion": {"model": edge_distortion(np.asarray(model_seq, dtype=np.float64), cond, faces),
-                            "refined": edge_distortion(res.frames, cond, faces)},
+        "edge_distortion": {"model": edge_distortion(np.asarray(model_seq, dtype=np.float64), rest, faces),
+                            "refined": edge_distortion(res.frames, rest, faces)},
         "losses": {k: round(v, 6) for k, v in res.losses.items()},
     }
     return JobRefinement(frames=res.frames if used else None, report=report)

@@ -153,6 +153,27 @@ def test_job_step_keeps_the_better_start_and_falls_back(scene) -> None:
     assert job.report["silhouette_iou_after"]["mean"] < job.report["silhouette_iou_before"]["mean"]
 
 
+def test_job_step_keeps_the_rest_shape_not_the_condition_pose(scene) -> None:
+    """A chained window is conditioned on the previous window's pose, which may already be distorted (here:
+    the bar stretched by 25 % along its length). Given the user's mesh as ``rest``, rigidity pulls the
+    edges back to the mesh's lengths and the report measures distortion against it; without it, the
+    stretched pose is what rigidity keeps, and the distortion is carried on."""
+    cond, faces, masks = scene["cond"], scene["faces"], scene["masks"]
+    stretched = cond * np.array([1.25, 1.0, 1.0])
+    start = np.repeat(stretched[None], T, axis=0)
+
+    def iou_fn(x: np.ndarray) -> np.ndarray:
+        return _iou(x, faces, masks)
+
+    kept = refine_for_job(stretched, faces, start, masks, iou_fn, QUICK, "static", rest=cond)
+    carried = refine_for_job(stretched, faces, start, masks, iou_fn, QUICK, "static")
+    assert kept.frames is not None and carried.frames is not None
+    d_kept, d_carried = edge_distortion(kept.frames, cond, faces), edge_distortion(carried.frames, cond, faces)
+    assert d_kept < 0.5 * d_carried, (d_kept, d_carried)
+    assert kept.report["edge_distortion"]["refined"] == pytest.approx(d_kept)
+    assert kept.report["edge_distortion"]["model"] == pytest.approx(edge_distortion(start, cond, faces))
+
+
 def test_building_blocks() -> None:
     # Rotations: orthonormal, identity at zero, the right angle.
     w = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, np.pi / 2], [0.3, -0.2, 0.5]])
