@@ -160,7 +160,13 @@ class ModelRunner:
                 video = self.video_encoder(video_rgb).to(self.device)  # (1, L_v, V)
             else:
                 masks = torch.as_tensor(silhouettes, dtype=torch.float32, device=self.device)[None]  # (1, T, S, S)
-                video = self.video_encoder(masks)  # (1, L_v, V)
+                cond_sil = None
+                if getattr(self.video_encoder.cfg, "cond_image", False):  # the mesh as posed, same framing
+                    from model.video import condition_silhouette
+
+                    cond_sil = torch.as_tensor(condition_silhouette(cond, faces, cfg.image_size),
+                                               device=self.device)[None]  # (1, S, S)
+                video = self.video_encoder(masks, cond_sil)  # (1, L_v, V)
             timings["encode_video"] = time.perf_counter() - t0
 
             t0 = time.perf_counter()

@@ -83,6 +83,16 @@ def prepare_clip(clip: Clip, cfg: ModelConfig, pool: int) -> PreparedClip:
     )
 
 
+def pooled_condition(items: Sequence[PreparedClip], image_size: int, pool: int) -> torch.Tensor:
+    """The condition meshes' own framed silhouettes, pooled: (n, s, s) float32 in [0, 1] (the input of an
+    encoder with ``cond_image``; :func:`model.video.condition_silhouette`, as at inference)."""
+    from model.video import condition_silhouette
+
+    out = [pool_silhouettes(condition_silhouette(it.pc[0].numpy(), it.faces, image_size)[None], pool)[0]
+           for it in items]
+    return torch.from_numpy(np.stack(out)) if out else torch.zeros(0, image_size // pool, image_size // pool)
+
+
 #################################################################################
 #                                   Batches                                     #
 #################################################################################

@@ -24,7 +24,7 @@ from model.config import ModelConfig
 from model.dit import RDMeshDiT
 from model.flow import LatentStats
 from model.train.checkpoint import JSONLLogger, last_val_step, load_checkpoint, save_checkpoint
-from model.train.data import PreparedClip, collate
+from model.train.data import PreparedClip, collate, pooled_condition
 from model.train.generate import generate
 from model.train.metrics import eucd, first_frame_eucd, jump_alignment
 from model.train.schedule import warmup_cosine
@@ -76,8 +76,10 @@ def dit_step_loss(
     noise: torch.Tensor | None = None,
     u: torch.Tensor | None = None,
     drop: torch.Tensor | None = None,
+    cond_pooled: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
-    """x_start: (B, K, C) rescaled latents, pooled: (B, T, s, s) -> batch-mean flow losses."""
+    """x_start: (B, K, C) rescaled latents, pooled: (B, T, s, s), cond_pooled: (B, s, s) the condition
+    meshes' silhouettes (an encoder with ``cond_image``) -> batch-mean flow losses."""
     b = x_start.shape[0]
     if drop is None:
         drop = torch.rand(b, generator=generator) < tc.p_drop_video
@@ -86,7 +88,7 @@ def dit_step_loss(
     if u is None:
         u = flow_times(b, tc, generator)
     with autocast(tc.bf16):
-        tokens = encoder.forward_pooled(pooled)
+        tokens = encoder.forward_pooled(pooled, cond_pooled)
         out = flow.rf_training_loss(
             lambda x, t, v: dit(x, t, v).float(),
             x_start,
@@ -113,8 +115,10 @@ def validate_dit(
     val_clips: Sequence[PreparedClip],
     gen_clips: int,
     tc: DiTTrainConfig,
+    val_cond: torch.Tensor | None = None,
 ) -> dict[str, float]:
-    """Flow loss at fixed noise / times over the validation latents and generation EucD of a few clips."""
+    """Flow loss at fixed noise / times over the validation latents and generation EucD of a few clips
+    (``val_cond``: the clips' pooled condition silhouettes, for an encoder with ``cond_image``)."""
     dit.eval()
     encoder.eval()
     g = torch.Generator().manual_seed(1234)
@@ -128,6 +132,7 @@ def validate_dit(
             dit, encoder, cfg, x, pooled, tc,
             noise=torch.randn(x.shape, generator=g), u=torch.rand(n, generator=g),
             drop=torch.zeros(n, dtype=torch.bool),
+            cond_pooled=None if val_cond is None else val_cond[i : i + n],
         )
         losses.append(float(out["mse_x1"] + out["mse_xt"]) * n)  # unweighted, comparable across runs
         jump.append(float(out["mse_x1"]) * n)
@@ -135,9 +140,10 @@ def validate_dit(
     if gen_clips > 0:
         e, f, a = [], [], []
         for i in range(0, min(gen_clips, len(val_clips)), 8):
-            b = collate(val_clips[i : min(i + 8, gen_clips)])
-            pred = generate(cfg, vae, dit, encoder, stats, b.cond, b.valid_mask, b.graph,
-                            encoder.forward_pooled(b.pooled), seed=0)
+            j = min(i + 8, gen_clips)
+            b = collate(val_clips[i:j])
+            tokens = encoder.forward_pooled(b.pooled, None if val_cond is None else val_cond[i:j])
+            pred = generate(cfg, vae, dit, encoder, stats, b.cond, b.valid_mask, b.graph, tokens, seed=0)
             e.append(eucd(pred, b.seq, b.cond, b.valid_mask))
             f.append(first_frame_eucd(pred, b.seq, b.cond, b.valid_mask))
             a.append(jump_alignment(pred, b.seq, b.cond, b.valid_mask))
@@ -173,6 +179,10 @@ def train_dit(
     opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
     gen = torch.Generator().manual_seed(tc.seed)
     step, best_score, elapsed = 0, float("inf"), 0.0
+    train_cond = val_cond = None
+    if enc_cfg.cond_image:  # rendered once: (n, s, s) uint8 / float
+        train_cond = (pooled_condition(train, enc_cfg.image_size, enc_cfg.pool) * 255).round().to(torch.uint8)
+        val_cond = pooled_condition(val, enc_cfg.image_size, enc_cfg.pool)
     if last.is_file():
         st = load_checkpoint(last)
         dit.load_state_dict(st["dit"])
@@ -187,12 +197,15 @@ def train_dit(
 
             b = load_bundle(tc.init_from)
             dit.load_state_dict(b.dit.state_dict())
-            encoder.load_state_dict(b.video_encoder.state_dict())
+            # an encoder that adds inputs (``cond_image``) starts them at zero: only those may be missing
+            missing, unexpected = encoder.load_state_dict(b.video_encoder.state_dict(), strict=False)
+            if unexpected or any(not k.startswith("cond_") for k in missing):
+                raise ValueError(f"encoder of {tc.init_from} does not fit: missing {missing}, unexpected {unexpected}")
         log.log("start", config=cfg.to_dict(), encoder=dataclasses.asdict(enc_cfg),
                 train=dataclasses.asdict(tc), n_train=len(train), n_val=len(val))
         if tc.init_from and val:
             # the warm start is a candidate too: a run that never beats it keeps it as its best
-            v = validate_dit(cfg, vae, dit, encoder, stats, val_latents, val, tc.val_gen_clips, tc)
+            v = validate_dit(cfg, vae, dit, encoder, stats, val_latents, val, tc.val_gen_clips, tc, val_cond)
             log.log("val", step=0, elapsed_s=0.0, **v)
             best_score = v.get("gen_eucd", v["flow_loss"])
             save_checkpoint(best, {"dit": dit.state_dict(), "encoder": encoder.state_dict(), "step": 0, "val": v})
@@ -220,7 +233,8 @@ def train_dit(
                 g["lr"] = lr
             idx = torch.randint(len(train), (tc.batch_size,), generator=gen)
             pooled = torch.stack([train[i].pooled for i in idx.tolist()]).float() / 255.0
-            losses = dit_step_loss(dit, encoder, cfg, x_train[idx], pooled, tc, generator=gen)
+            cond_pooled = None if train_cond is None else train_cond[idx].float() / 255.0
+            losses = dit_step_loss(dit, encoder, cfg, x_train[idx], pooled, tc, generator=gen, cond_pooled=cond_pooled)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             gnorm = torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)
@@ -234,7 +248,7 @@ def train_dit(
             bar.update(1)
             bar.set_postfix(loss=f"{rec['loss']:.4f}")
             if step % tc.val_every == 0 or step == tc.steps:
-                v = validate_dit(cfg, vae, dit, encoder, stats, val_latents, val, tc.val_gen_clips, tc)
+                v = validate_dit(cfg, vae, dit, encoder, stats, val_latents, val, tc.val_gen_clips, tc, val_cond)
                 log.log("val", step=step, elapsed_s=round(elapsed, 1), **v)
                 score = v.get("gen_eucd", v["flow_loss"])
                 if score < best_score:
@@ -245,7 +259,7 @@ def train_dit(
             if step % tc.ckpt_every == 0:
                 save_checkpoint(last, state())
         if step > 0 and step % tc.val_every != 0 and step != tc.steps and last_val_step(log) != step:
-            v = validate_dit(cfg, vae, dit, encoder, stats, val_latents, val, tc.val_gen_clips, tc)
+            v = validate_dit(cfg, vae, dit, encoder, stats, val_latents, val, tc.val_gen_clips, tc, val_cond)
             log.log("val", step=step, elapsed_s=round(elapsed, 1), **v)
             score = v.get("gen_eucd", v["flow_loss"])
             if score < best_score:

@@ -18,7 +18,7 @@ import torch
 from tqdm import tqdm
 
 from model.train.bundle import Bundle
-from model.train.data import PreparedClip, collate
+from model.train.data import PreparedClip, collate, pooled_condition
 from model.train.generate import generate
 from model.train.metrics import eucd, first_frame_eucd, jump_alignment, static_baseline
 from model.train.vae_trainer import reconstruct
@@ -46,7 +46,10 @@ def evaluate_bundle(
         r = reconstruct(bundle.vae, cfg, b)
         rec.append(eucd(r, b.seq, b.cond, m))
         rec1.append(first_frame_eucd(r, b.seq, b.cond, m))
-        tokens = bundle.video_encoder.forward_pooled(b.pooled)
+        enc_cfg = bundle.video_encoder.cfg
+        cond_pooled = (pooled_condition(clips[i : i + batch_size], enc_cfg.image_size, enc_cfg.pool)
+                       if enc_cfg.cond_image else None)
+        tokens = bundle.video_encoder.forward_pooled(b.pooled, cond_pooled)
         pred = generate(cfg, bundle.vae, bundle.dit, bundle.video_encoder, bundle.stats, b.cond, m, b.graph,
                         tokens, steps=steps, guidance_scale=guidance_scale, seed=seed + i,
                         noise_scale=noise_scale)

@@ -13,6 +13,13 @@ embedding must learn to find a centroid; the descriptor hands the subject's trav
 articulation to the transformer at full frame rate (measured for issue 5: the patch-only encoder
 trained with the DiT left the flow loss with and without the video equal within 0.007).
 
+With ``cond_image`` the encoder is also given the condition mesh's own framed silhouette
+(:func:`condition_silhouette`, the same camera and framing rule as the video). Its patches are embedded
+and added to the tubelet tokens of the same spatial slot at every time slot, and its descriptor to every
+frame token, so each token holds what the video shows there and what the mesh, as posed, would show:
+the pose rectification (the jump offset) is the difference between the two. Both embeddings start at
+zero, so a trained encoder warm-starts exactly.
+
 Shapes: B batch, T frames, S silhouette side, s = S / pool, Lt = T / tubelet time slots,
 Ls = (s / patch)² spatial slots, L = Lt·Ls patch tokens (+ T frame tokens), W width, V output
 (video) width, D = 2s + 14 descriptor features per frame.
@@ -24,6 +31,7 @@ import dataclasses
 import json
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -49,6 +57,7 @@ class SilhouetteEncoderConfig:
     heads: int = 4
     out_dim: int = 256  # V: the DiT's ``video_dim``
     frame_tokens: bool = False  # one extra token per frame from the frame's mask descriptor
+    cond_image: bool = False  # the condition mesh's own framed silhouette is an input too (render and compare)
 
     def __post_init__(self) -> None:
         if self.image_size % self.pool or (self.image_size // self.pool) % self.patch:
@@ -204,6 +213,10 @@ class SilhouetteEncoder(nn.Module):
                 nn.Linear(cfg.descriptor_dim, w), nn.GELU(), nn.Linear(w, w)
             )
             self.pos_frame = nn.Parameter(torch.zeros(cfg.frames, w))
+        if cfg.cond_image:
+            self.cond_patch_embed = nn.Linear(cfg.patch * cfg.patch, w)
+            if cfg.frame_tokens:
+                self.cond_frame_embed = nn.Linear(cfg.descriptor_dim, w)
         self.blocks = nn.ModuleList([EncoderBlock(w, cfg.heads) for _ in range(cfg.depth)])
         self.norm_out = nn.LayerNorm(w)
         self.out_proj = nn.Linear(w, cfg.out_dim)
@@ -217,6 +230,11 @@ class SilhouetteEncoder(nn.Module):
             if isinstance(m, nn.Linear):
                 nn.init.xavier_uniform_(m.weight)
                 nn.init.zeros_(m.bias)
+        if self.cfg.cond_image:  # zero: the condition image starts as no input (exact warm start)
+            for m in (getattr(self, "cond_patch_embed", None), getattr(self, "cond_frame_embed", None)):
+                if m is not None:
+                    nn.init.zeros_(m.weight)
+                    nn.init.zeros_(m.bias)
         nn.init.normal_(self.pos_time, std=0.02)
         nn.init.normal_(self.pos_space, std=0.02)
         if self.cfg.frame_tokens:
@@ -243,22 +261,42 @@ class SilhouetteEncoder(nn.Module):
         x = x.permute(0, 1, 3, 5, 2, 4, 6)  # (B, Lt, g, g, tubelet, p, p)
         return x.reshape(b, c.num_patch_tokens, c.tubelet * c.patch * c.patch)
 
-    def forward_pooled(self, pooled: torch.Tensor) -> torch.Tensor:
-        """pooled: (B, T, s, s) -> (B, L, V)."""
+    def forward_pooled(self, pooled: torch.Tensor, cond_pooled: torch.Tensor | None = None) -> torch.Tensor:
+        """pooled: (B, T, s, s), cond_pooled: (B, s, s) the condition's silhouette (``cond_image``) -> (B, L, V)."""
         c = self.cfg
+        if c.cond_image and (cond_pooled is None or cond_pooled.shape != (pooled.shape[0], *pooled.shape[2:])):
+            raise ValueError("this encoder needs the condition mesh's pooled silhouette (B, s, s) as well")
         x = self.patch_embed(self.patchify(pooled))  # (B, L, W)
         pos = (self.pos_time[:, None, :] + self.pos_space[None, :, :]).reshape(c.num_patch_tokens, c.width)
         x = x + pos  # (B, Lt·Ls, W)
+        if c.cond_image:
+            g = c.pooled_size // c.patch
+            cp = cond_pooled.float().reshape(-1, g, c.patch, g, c.patch).permute(0, 1, 3, 2, 4)
+            ce = self.cond_patch_embed(cp.reshape(-1, c.space_slots, c.patch * c.patch))  # (B, Ls, W)
+            x = (x.reshape(-1, c.time_slots, c.space_slots, c.width) + ce[:, None]).reshape(x.shape)
         if c.frame_tokens:
             f = self.frame_embed(frame_descriptors(pooled)) + self.pos_frame  # (B, T, W)
+            if c.cond_image:
+                f = f + self.cond_frame_embed(frame_descriptors(cond_pooled.float()[:, None]))  # (B, 1, W) added
             x = torch.cat([x, f.to(x.dtype)], dim=1)  # (B, L, W)
         for blk in self.blocks:
             x = blk(x)
         return self.out_proj(self.norm_out(x))  # (B, L, V)
 
-    def forward(self, silhouettes: torch.Tensor) -> torch.Tensor:
-        """silhouettes: (B, T, S, S) framed masks in [0, 1] -> video tokens (B, L, V)."""
-        return self.forward_pooled(self.pool(silhouettes))
+    def forward(self, silhouettes: torch.Tensor, cond_silhouette: torch.Tensor | None = None) -> torch.Tensor:
+        """silhouettes: (B, T, S, S) framed masks in [0, 1], cond_silhouette: (B, S, S) the condition mesh's
+        (:func:`condition_silhouette`; ``cond_image`` only) -> video tokens (B, L, V)."""
+        cp = None if cond_silhouette is None else self.pool(cond_silhouette[:, None])[:, 0]
+        return self.forward_pooled(self.pool(silhouettes), cp)
+
+
+def condition_silhouette(cond: np.ndarray, faces: np.ndarray, size: int) -> np.ndarray:
+    """The condition mesh's own framed silhouette (S, S) float32: ``cond`` (N, 3) seen as a one-frame video by
+    the camera and framing rule of the video silhouettes (DESIGN.md §3; the training-data recipe). Framing
+    does not depend on the mesh's scale or position, so the normalised and the raw mesh give the same image."""
+    from model.silhouette import render_framed_silhouettes
+
+    return render_framed_silhouettes(np.asarray(cond, dtype=np.float64)[None], np.asarray(faces), size).masks[0]
 
 
 def SilhouetteEncoder_small() -> SilhouetteEncoder:  # noqa: N802 - preset constructor, DiT style

@@ -461,3 +461,29 @@ def test_vae_cli_passes_init_from_and_posterior_choice(tmp_path):
     best = load_checkpoint(run / "vae_best.pt")["model"]
     for k, v in load_bundle(BUNDLED_WEIGHTS).vae.state_dict().items():
         assert torch.equal(best[k], v), k
+
+
+def test_warm_start_into_an_encoder_with_the_condition_image(trained, clips, tmp_path):
+    """A bundle without the condition image warm-starts an encoder with it (the new embeddings at zero, the
+    step-0 validation equal to the bundle's); training then moves them, and the bundle, the held-out
+    evaluation and the generation all feed the condition meshes' silhouettes."""
+    t = trained
+    path = save_bundle(tmp_path / "b.safetensors", t["cfg"], t["vae"], t["dit"], t["enc"], t["stats"],
+                       dtype=torch.float32)
+    enc_cfg = dataclasses.replace(t["enc_cfg"], cond_image=True)
+    args = (t["cfg"], enc_cfg, t["vae"], t["stats"], t["lat"][:4], clips[:4], t["lat"][4:], clips[4:])
+    tc = dataclasses.replace(t["tc"], steps=4, val_every=4, init_from=str(path))
+    dit, enc = train_dit(*args, tmp_path / "c", tc, progress=False)
+    ref = train_dit(t["cfg"], t["enc_cfg"], *args[2:], tmp_path / "p", dataclasses.replace(tc, steps=0),
+                    progress=False)
+    val_c = [r for r in read_jsonl(tmp_path / "c" / "dit_log.jsonl") if r["kind"] == "val"]
+    val_p = [r for r in read_jsonl(tmp_path / "p" / "dit_log.jsonl") if r["kind"] == "val"]
+    assert val_c[0]["step"] == 0 and val_c[0]["flow_loss"] == pytest.approx(val_p[0]["flow_loss"], abs=1e-6)
+    last = load_checkpoint(tmp_path / "c" / "dit_last.pt")["encoder"]
+    assert float(last["cond_patch_embed.weight"].abs().max()) > 0  # it learnt from the condition image
+    assert ref[1].cfg.cond_image is False
+    out = save_bundle(tmp_path / "c.safetensors", t["cfg"], t["vae"], dit, enc, t["stats"], dtype=torch.float32)
+    b = load_bundle(out)
+    assert b.video_encoder.cfg.cond_image
+    res = evaluate_bundle(b, clips[4:], progress=False)
+    assert math.isfinite(res["gen_eucd"]) and res["clips"] == 2

@@ -3,6 +3,8 @@ determinism."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -109,3 +111,46 @@ def test_bad_shapes_and_configs_raise():
 def test_config_json_round_trip():
     cfg = silhouette_encoder_config(small(), depth=3)
     assert SilhouetteEncoderConfig.from_json(cfg.to_json()) == cfg
+
+
+def test_condition_image_starts_as_no_input_and_then_is_one():
+    """``cond_image``: the condition mesh's framed silhouette enters through zero-initialised embeddings,
+    so an encoder without it loads into one with it and gives the same tokens (an exact warm start);
+    once those embeddings are trained, the tokens depend on the condition image, and they get gradient."""
+    torch.manual_seed(2)
+    plain = SilhouetteEncoder(dataclasses.replace(TINY, frame_tokens=True)).eval()
+    withc = SilhouetteEncoder(dataclasses.replace(TINY, frame_tokens=True, cond_image=True)).eval()
+    missing, unexpected = withc.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and sorted(missing) == ["cond_frame_embed.bias", "cond_frame_embed.weight",
+                                                  "cond_patch_embed.bias", "cond_patch_embed.weight"]
+    video, ca, cb = torch.rand(2, 8, 32, 32), torch.rand(2, 32, 32), torch.rand(2, 32, 32)
+    with torch.no_grad():
+        assert torch.equal(withc(video, ca), plain(video))
+    with pytest.raises(ValueError, match="condition"):
+        withc(video)
+    withc.train()
+    withc(video, ca).pow(2).sum().backward()
+    for name in ("cond_patch_embed.weight", "cond_frame_embed.weight"):
+        assert float(withc.get_parameter(name).grad.abs().max()) > 0, name
+    with torch.no_grad():
+        for p in (withc.cond_patch_embed.weight, withc.cond_frame_embed.weight):
+            p.normal_(std=0.1)
+        withc.eval()
+        assert float((withc(video, ca) - withc(video, cb)).abs().max()) > 1e-3
+
+
+def test_condition_silhouette_is_the_video_framing_of_the_mesh():
+    """The condition image is the training recipe's framed silhouette of the mesh as a one-frame video: the
+    same for the raw and the normalised mesh (framing ignores scale and position)."""
+    import numpy as np
+    import trimesh
+
+    from model.silhouette import render_framed_silhouettes
+    from model.video import condition_silhouette
+
+    m = trimesh.creation.box(extents=(1.0, 0.4, 0.3))
+    v, f = np.asarray(m.vertices), np.asarray(m.faces)
+    img = condition_silhouette(v, f, 64)
+    assert img.shape == (64, 64) and img.dtype == np.float32 and 0.1 < img.mean() < 0.9
+    np.testing.assert_array_equal(img, render_framed_silhouettes(v[None], f, 64).masks[0])
+    np.testing.assert_allclose(condition_silhouette(3.0 * v + 5.0, f, 64), img, atol=1e-4)
