@@ -119,6 +119,9 @@ def dit_cmd(
     jump_weight: Annotated[
         float, typer.Option(help="weight of the jump channels' flow loss (1: jump + trajectory, as released)")
     ] = 1.0,
+    new_lr_scale: Annotated[
+        float, typer.Option(help="learning-rate factor of the inputs a warm start adds at zero (cond_image)")
+    ] = 1.0,
     seed: int = 0,
     threads: int = 2,
     train_clips: NTrain = None,
@@ -140,6 +143,7 @@ def dit_cmd(
         bf16=bf16,
         time_power=time_power,
         jump_weight=jump_weight,
+        new_lr_scale=new_lr_scale,
         seed=seed,
         init_from=init_from,
     )

@@ -58,6 +58,9 @@ class DiTTrainConfig:
     max_minutes: float | None = None  # stop (and checkpoint) after this much wall time in this call
     stop_at_step: int | None = None  # stop (and checkpoint) at this step (an interruption, for tests)
     init_from: str | None = None  # a bundle whose DiT and encoder start a new run (warm start)
+    # learning-rate factor of the inputs a warm start adds at zero (the encoder's ``cond_*`` embeddings):
+    # Adam moves a weight by about lr per step, so at the warm start's small lr they would barely grow
+    new_lr_scale: float = 1.0
 
 
 def flow_times(b: int, tc: DiTTrainConfig, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -176,7 +179,10 @@ def train_dit(
     vae.eval().requires_grad_(False)
     dit, encoder = RDMeshDiT(cfg.dit), SilhouetteEncoder(enc_cfg)
     params = list(dit.parameters()) + list(encoder.parameters())
-    opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
+    new = [p for n, p in encoder.named_parameters() if n.startswith("cond_")] if tc.init_from else []
+    old = [p for p in params if all(p is not q for q in new)]
+    groups = [{"params": old, "lr_scale": 1.0}] + ([{"params": new, "lr_scale": tc.new_lr_scale}] if new else [])
+    opt = torch.optim.AdamW(groups, lr=tc.lr, weight_decay=tc.weight_decay)
     gen = torch.Generator().manual_seed(tc.seed)
     step, best_score, elapsed = 0, float("inf"), 0.0
     train_cond = val_cond = None
@@ -230,7 +236,7 @@ def train_dit(
                 break
             lr = warmup_cosine(step, tc.steps, tc.warmup, tc.lr, tc.min_lr_ratio)
             for g in opt.param_groups:
-                g["lr"] = lr
+                g["lr"] = lr * g.get("lr_scale", 1.0)
             idx = torch.randint(len(train), (tc.batch_size,), generator=gen)
             pooled = torch.stack([train[i].pooled for i in idx.tolist()]).float() / 255.0
             cond_pooled = None if train_cond is None else train_cond[idx].float() / 255.0

@@ -481,6 +481,11 @@ def test_warm_start_into_an_encoder_with_the_condition_image(trained, clips, tmp
     assert val_c[0]["step"] == 0 and val_c[0]["flow_loss"] == pytest.approx(val_p[0]["flow_loss"], abs=1e-6)
     last = load_checkpoint(tmp_path / "c" / "dit_last.pt")["encoder"]
     assert float(last["cond_patch_embed.weight"].abs().max()) > 0  # it learnt from the condition image
+    # new_lr_scale: the added embeddings move by that factor more (Adam's step is about lr), the rest alike
+    train_dit(*args, tmp_path / "f", dataclasses.replace(tc, new_lr_scale=10.0), progress=False)
+    fast = load_checkpoint(tmp_path / "f" / "dit_last.pt")["encoder"]
+    ratio = float(fast["cond_patch_embed.weight"].norm() / last["cond_patch_embed.weight"].norm())
+    assert 5.0 < ratio < 15.0, ratio
     assert ref[1].cfg.cond_image is False
     out = save_bundle(tmp_path / "c.safetensors", t["cfg"], t["vae"], dit, enc, t["stats"], dtype=torch.float32)
     b = load_bundle(out)
