@@ -161,7 +161,7 @@ class ModelRunner:
             else:
                 masks = torch.as_tensor(silhouettes, dtype=torch.float32, device=self.device)[None]  # (1, T, S, S)
                 cond_sil = None
-                if getattr(self.video_encoder.cfg, "cond_image", False):  # the mesh as posed, same framing
+                if self.video_encoder.cfg.cond_image:  # the mesh as posed, same framing
                     from model.video import condition_silhouette
 
                     cond_sil = torch.as_tensor(condition_silhouette(cond, faces, cfg.image_size),

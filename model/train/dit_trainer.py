@@ -31,6 +31,7 @@ from model.train.schedule import warmup_cosine
 from model.train.vae_trainer import autocast
 from model.vae import RDMeshVAE
 from model.video import SilhouetteEncoder, SilhouetteEncoderConfig
+from model.video.silhouette_encoder import ADDED_PREFIX
 
 
 @dataclass(frozen=True)
@@ -179,7 +180,7 @@ def train_dit(
     vae.eval().requires_grad_(False)
     dit, encoder = RDMeshDiT(cfg.dit), SilhouetteEncoder(enc_cfg)
     params = list(dit.parameters()) + list(encoder.parameters())
-    new = [p for n, p in encoder.named_parameters() if n.startswith("cond_")] if tc.init_from else []
+    new = [p for m in encoder.added_inputs() for p in m.parameters()] if tc.init_from else []
     old = [p for p in params if all(p is not q for q in new)]
     groups = [{"params": old, "lr_scale": 1.0}] + ([{"params": new, "lr_scale": tc.new_lr_scale}] if new else [])
     opt = torch.optim.AdamW(groups, lr=tc.lr, weight_decay=tc.weight_decay)
@@ -205,7 +206,7 @@ def train_dit(
             dit.load_state_dict(b.dit.state_dict())
             # an encoder that adds inputs (``cond_image``) starts them at zero: only those may be missing
             missing, unexpected = encoder.load_state_dict(b.video_encoder.state_dict(), strict=False)
-            if unexpected or any(not k.startswith("cond_") for k in missing):
+            if unexpected or any(not k.startswith(ADDED_PREFIX) for k in missing):
                 raise ValueError(f"encoder of {tc.init_from} does not fit: missing {missing}, unexpected {unexpected}")
         log.log("start", config=cfg.to_dict(), encoder=dataclasses.asdict(enc_cfg),
                 train=dataclasses.asdict(tc), n_train=len(train), n_val=len(val))

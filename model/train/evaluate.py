@@ -39,6 +39,7 @@ def evaluate_bundle(
     """Mean figures over ``clips`` (and the wall time)."""
     cfg = bundle.config
     rec, rec1, gen, first, align, static, first_static = [], [], [], [], [], [], []
+    enc_cfg = bundle.video_encoder.cfg
     t0 = time.perf_counter()
     for i in tqdm(range(0, len(clips), batch_size), desc="eval", disable=not progress):
         b = collate(clips[i : i + batch_size])
@@ -46,7 +47,6 @@ def evaluate_bundle(
         r = reconstruct(bundle.vae, cfg, b)
         rec.append(eucd(r, b.seq, b.cond, m))
         rec1.append(first_frame_eucd(r, b.seq, b.cond, m))
-        enc_cfg = bundle.video_encoder.cfg
         cond_pooled = (pooled_condition(clips[i : i + batch_size], enc_cfg.image_size, enc_cfg.pool)
                        if enc_cfg.cond_image else None)
         tokens = bundle.video_encoder.forward_pooled(b.pooled, cond_pooled)

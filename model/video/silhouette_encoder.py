@@ -198,6 +198,9 @@ class EncoderBlock(nn.Module):
 #################################################################################
 
 
+ADDED_PREFIX = "cond_"  # module names of the added inputs' embeddings
+
+
 class SilhouetteEncoder(nn.Module):
     """Spatio-temporal patch transformer: framed silhouettes (B, T, S, S) -> video tokens (B, L, V)."""
 
@@ -230,15 +233,18 @@ class SilhouetteEncoder(nn.Module):
             if isinstance(m, nn.Linear):
                 nn.init.xavier_uniform_(m.weight)
                 nn.init.zeros_(m.bias)
-        if self.cfg.cond_image:  # zero: the condition image starts as no input (exact warm start)
-            for m in (getattr(self, "cond_patch_embed", None), getattr(self, "cond_frame_embed", None)):
-                if m is not None:
-                    nn.init.zeros_(m.weight)
-                    nn.init.zeros_(m.bias)
+        for m in self.added_inputs():  # zero: the condition image starts as no input (exact warm start)
+            nn.init.zeros_(m.weight)
+            nn.init.zeros_(m.bias)
         nn.init.normal_(self.pos_time, std=0.02)
         nn.init.normal_(self.pos_space, std=0.02)
         if self.cfg.frame_tokens:
             nn.init.normal_(self.pos_frame, std=0.02)
+
+    def added_inputs(self) -> list[nn.Linear]:
+        """The embeddings of the inputs added to the base encoder (``cond_image``), zero at initialisation:
+        what a warm start from an encoder without them leaves unset."""
+        return [m for n, m in self.named_children() if n.startswith(ADDED_PREFIX)]
 
     def pool(self, silhouettes: torch.Tensor) -> torch.Tensor:
         """Area averaging: (B, T, S, S) in [0, 1] -> (B, T, s, s). Exact, so training may cache it."""
