@@ -72,6 +72,10 @@ class DiTConfig:
     dit_layers: int = 1  # number of Wan layers concatenated on the feature axis
     video_dim: int = 3072  # feature width of one video layer (Wan2.2-TI2V-5B: 3072)
     init_scale: float = 0.25
+    # Init scale of the video cross-attention's linears (None: ``init_scale``, the release). See
+    # model/weights/README.md, session 9: at 0.25 the small preset's cross-attention stayed uniform
+    # and added ~1 % to the residual stream after 4,000 CPU steps.
+    video_init_scale: float | None = None
 
     @property
     def video_channels(self) -> int:

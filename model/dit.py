@@ -188,20 +188,18 @@ class RDMeshDiT(nn.Module):
     def initialize_weights(self) -> None:
         """The release's init: N(0, (init_scale/√W)²) for the time MLP and every attention / MLP layer of
         the blocks, zero biases; ``output_proj`` zero so the first prediction is 0; the AdaLN linear
-        and the input / video projections keep PyTorch's default init (the release does not zero them)."""
+        and the input / video projections keep PyTorch's default init (the release does not zero them).
+        ``video_init_scale``, when set, replaces ``init_scale`` for the video cross-attention's three
+        linears (the cross-attention has no gate: at 0.25 it stayed near zero in CPU-length training)."""
         std = self.cfg.init_scale * math.sqrt(1.0 / self.cfg.width)
-        linears = [self.time_embed.c_fc, self.time_embed.c_proj]
+        vs = self.cfg.init_scale if self.cfg.video_init_scale is None else self.cfg.video_init_scale
+        std_vid = vs * math.sqrt(1.0 / self.cfg.width)
+        linears = [(self.time_embed.c_fc, std), (self.time_embed.c_proj, std)]
         for blk in self.backbone.resblocks:
-            linears += [
-                blk.attn_vid.c_q,
-                blk.attn_vid.c_kv,
-                blk.attn_vid.c_proj,
-                blk.attn.c_qkv,
-                blk.attn.c_proj,
-            ]
-            linears += [blk.mlp.c_fc, blk.mlp.c_proj]
-        for lin in linears:
-            nn.init.normal_(lin.weight, std=std)
+            linears += [(blk.attn_vid.c_q, std_vid), (blk.attn_vid.c_kv, std_vid), (blk.attn_vid.c_proj, std_vid)]
+            linears += [(blk.attn.c_qkv, std), (blk.attn.c_proj, std), (blk.mlp.c_fc, std), (blk.mlp.c_proj, std)]
+        for lin, s in linears:
+            nn.init.normal_(lin.weight, std=s)
             nn.init.zeros_(lin.bias)
         nn.init.zeros_(self.output_proj.weight)
         nn.init.zeros_(self.output_proj.bias)

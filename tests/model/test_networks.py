@@ -341,6 +341,22 @@ def test_initialize_weights_release_rules():
     assert torch.all(out == 0)  # zero-initialised output projection
 
 
+def test_video_init_scale_sets_only_the_cross_attention():
+    """``DiTConfig.video_init_scale`` scales the video cross-attention's init; the rest keeps init_scale."""
+    cfg = dataclasses.replace(small().dit, video_init_scale=1.0)
+    torch.manual_seed(0)
+    dit = RDMeshDiT(cfg)
+    blk = dit.backbone.resblocks[0]
+    w = cfg.width
+    for lin in (blk.attn_vid.c_q, blk.attn_vid.c_kv, blk.attn_vid.c_proj):
+        assert abs(float(lin.weight.std()) - 1.0 / math.sqrt(w)) < 0.1 / math.sqrt(w)
+    for lin in (blk.attn.c_qkv, blk.mlp.c_fc):
+        assert abs(float(lin.weight.std()) - 0.25 / math.sqrt(w)) < 0.025 / math.sqrt(w)
+    release = RDMeshDiT(small().dit)  # default None: the release's single scale
+    kv = release.backbone.resblocks[0].attn_vid.c_kv.weight
+    assert abs(float(kv.std()) - 0.25 / math.sqrt(w)) < 0.025 / math.sqrt(w)
+
+
 def test_presets_dimensions_and_token_rule():
     off = official()
     assert off.vae.latent_channels == 144 == off.dit.input_channels
