@@ -194,7 +194,7 @@ def official() -> ModelConfig:
 
 
 def small() -> ModelConfig:
-    """The CPU default: padding-neutral, sparse neighbour attention, 12-step Euler sampling.
+    """The CPU default: padding-neutral, sparse neighbour attention, 3-step Euler sampling.
 
     Sized for a CFG sample of a 5k-vertex mesh at T = 64 in well under 3 s on 2 cores and for
     bundled weights of ≤ 30 MB (bench/bench_model.py prints the parameter count and latency).
@@ -226,9 +226,11 @@ def small() -> ModelConfig:
             output_channels=72,
             dit_layers=1,
             video_dim=256,
+            video_init_scale=1.0,  # the cross-attention is read only with this init (model card, session 9)
         ),
-        # guidance 1 and start noise 0.5: the best of a sweep on the 32 validation clips (model card)
-        sampler=SamplerConfig(method="euler", steps=13, guidance_scale=1.0, noise_scale=0.5),
+        # 4 grid points (3 Euler steps), guidance 1, start noise 0.25: the best of a sweep on the 32
+        # validation clips (model card, session 9)
+        sampler=SamplerConfig(method="euler", steps=4, guidance_scale=1.0, noise_scale=0.25),
         num_hops=3,
         alpha_hops=0.5,
         min_tokens=256,

@@ -23,9 +23,9 @@ N_TEST=${N_TEST:-200}         # held-out clips of the acceptance figures
 VAE_STEPS=${VAE_STEPS:-4500}
 VAE_LR=${VAE_LR:-1e-3}
 VAE_MIN=${VAE_MIN:-50}        # wall-time cap of the VAE stage (minutes; resumable)
-DIT_STEPS=${DIT_STEPS:-4000}
+DIT_STEPS=${DIT_STEPS:-3200}
 DIT_LR=${DIT_LR:-5e-4}
-DIT_MIN=${DIT_MIN:-58}
+DIT_MIN=${DIT_MIN:-80}
 TIME_POWER=${TIME_POWER:-2}    # DiT flow times u = U(0,1)^p: more steps near the noise end (session 5)
 # bf16 autocast for the DiT stage where the CPU has bf16 units (AMX / AVX512-BF16: measured 3x faster
 # per step on this project's Xeon); on other CPUs bf16 is emulated and slower, so fp32.
@@ -54,7 +54,7 @@ fi
     --no-sample-posterior --train-clips "$N_TRAIN" --val-clips "$N_VAL" "${INIT[@]}" $T
 "$BIN/rdmesh" train latents --data "$DATA" --run "$RUN" --train-clips "$N_TRAIN" --val-clips "$N_VAL" $T
 "$BIN/rdmesh" train dit --data "$DATA" --run "$RUN" --steps "$DIT_STEPS" --lr "$DIT_LR" --warmup 100 --batch 16 \
-    --val-every 500 --val-gen-clips 16 --minutes "$DIT_MIN" --time-power "$TIME_POWER" --train-clips "$N_TRAIN" --val-clips "$N_VAL" \
+    --val-every 800 --val-gen-clips 16 --minutes "$DIT_MIN" --time-power "$TIME_POWER" --train-clips "$N_TRAIN" --val-clips "$N_VAL" \
     "${BF16[@]}" "${INIT[@]}" $T
 "$BIN/rdmesh" train bundle --run "$RUN" -o "$OUT" --dit last
 "$BIN/rdmesh" train eval --data "$DATA" --split test --clips "$N_TEST" --weights "$OUT" \
