@@ -352,7 +352,7 @@ def test_video_init_scale_sets_only_the_cross_attention():
         assert abs(float(lin.weight.std()) - 1.0 / math.sqrt(w)) < 0.1 / math.sqrt(w)
     for lin in (blk.attn.c_qkv, blk.mlp.c_fc):
         assert abs(float(lin.weight.std()) - 0.25 / math.sqrt(w)) < 0.025 / math.sqrt(w)
-    release = RDMeshDiT(small().dit)  # default None: the release's single scale
+    release = RDMeshDiT(dataclasses.replace(small().dit, video_init_scale=None))  # None: the release's one scale
     kv = release.backbone.resblocks[0].attn_vid.c_kv.weight
     assert abs(float(kv.std()) - 0.25 / math.sqrt(w)) < 0.025 / math.sqrt(w)
 
