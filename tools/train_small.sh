@@ -2,7 +2,8 @@
 # Reproduce model/weights/small.safetensors from scratch on the CPU (`make train`).
 #
 # Every step resumes: re-running after an interruption continues from the run directory's caches and
-# last checkpoints (runs/ is git-ignored). Budget: <= 3 h of wall time on 2 CPU cores.
+# last checkpoints (runs/ is git-ignored). Issue 5's budget is <= 3 h of wall time on 2 CPU cores; with
+# the second DiT stage (session 10) the whole recipe takes about 3.5 h on a CPU with bf16 units, over it.
 #
 #   tools/train_small.sh                       # defaults below
 #   RUN=runs/small DATA=interim VAE_MIN=70 DIT_MIN=60 tools/train_small.sh
@@ -26,6 +27,9 @@ VAE_MIN=${VAE_MIN:-50}        # wall-time cap of the VAE stage (minutes; resumab
 DIT_STEPS=${DIT_STEPS:-3200}
 DIT_LR=${DIT_LR:-5e-4}
 DIT_MIN=${DIT_MIN:-80}
+DIT2_STEPS=${DIT2_STEPS:-2400} # a second DiT stage, a warm restart from stage 1 (session 10); 0: none
+DIT2_LR=${DIT2_LR:-3e-4}
+DIT2_MIN=${DIT2_MIN:-100}
 TIME_POWER=${TIME_POWER:-2}    # DiT flow times u = U(0,1)^p: more steps near the noise end (session 5)
 # bf16 autocast for the DiT stage where the CPU has bf16 units (AMX / AVX512-BF16: measured 3x faster
 # per step on this project's Xeon); on other CPUs bf16 is emulated and slower, so fp32.
@@ -56,6 +60,20 @@ fi
 "$BIN/rdmesh" train dit --data "$DATA" --run "$RUN" --steps "$DIT_STEPS" --lr "$DIT_LR" --warmup 100 --batch 16 \
     --val-every 800 --val-gen-clips 16 --minutes "$DIT_MIN" --time-power "$TIME_POWER" --train-clips "$N_TRAIN" --val-clips "$N_VAL" \
     "${BF16[@]}" "${INIT[@]}" $T
-"$BIN/rdmesh" train bundle --run "$RUN" -o "$OUT" --dit last
+FINAL=$RUN
+if [ "$DIT2_STEPS" -gt 0 ]; then
+    # Stage 2: a warm restart of the DiT + encoder from stage 1's last state (fresh optimiser, a new
+    # warm-up and cosine), in its own run directory that shares stage 1's caches and VAE.
+    FINAL=$RUN/stage2
+    mkdir -p "$FINAL"
+    "$BIN/rdmesh" train bundle --run "$RUN" -o "$RUN/stage1.safetensors" --dit last
+    for f in config.json prepared_train.pt prepared_val.pt prepared_test.pt latents.pt vae_best.pt vae_last.pt vae_log.jsonl; do
+        if [ -e "$RUN/$f" ] && [ ! -e "$FINAL/$f" ]; then ln -s "$(cd "$RUN" && pwd)/$f" "$FINAL/$f"; fi
+    done
+    "$BIN/rdmesh" train dit --data "$DATA" --run "$FINAL" --steps "$DIT2_STEPS" --lr "$DIT2_LR" --warmup 100 --batch 16 \
+        --val-every 800 --val-gen-clips 16 --minutes "$DIT2_MIN" --time-power "$TIME_POWER" --train-clips "$N_TRAIN" \
+        --val-clips "$N_VAL" --init-from "$RUN/stage1.safetensors" "${BF16[@]}" $T
+fi
+"$BIN/rdmesh" train bundle --run "$FINAL" -o "$OUT" --dit last
 "$BIN/rdmesh" train eval --data "$DATA" --split test --clips "$N_TEST" --weights "$OUT" \
-    --cache "$RUN" -o "$RUN/eval.json" $T
+    --cache "$RUN" -o "$FINAL/eval.json" $T
