@@ -64,6 +64,8 @@ FINAL=$RUN
 if [ "$DIT2_STEPS" -gt 0 ]; then
     # Stage 2: a warm restart of the DiT + encoder from stage 1's last state (fresh optimiser, a new
     # warm-up and cosine), in its own run directory that shares stage 1's caches and VAE.
+    # It starts once, from wherever stage 1 stopped (its step count or its time cap); resuming stage 1
+    # later does not restart stage 2 (delete RUN/stage2 for that).
     FINAL=$RUN/stage2
     mkdir -p "$FINAL"
     "$BIN/rdmesh" train bundle --run "$RUN" -o "$RUN/stage1.safetensors" --dit last
