@@ -349,12 +349,12 @@ def test_video_init_scale_sets_only_the_cross_attention():
     blk = dit.backbone.resblocks[0]
     w = cfg.width
     for lin in (blk.attn_vid.c_q, blk.attn_vid.c_kv, blk.attn_vid.c_proj):
-        assert abs(float(lin.weight.std()) - 1.0 / math.sqrt(w)) < 0.1 / math.sqrt(w)
+        assert abs(float(lin.weight.detach().std()) - 1.0 / math.sqrt(w)) < 0.1 / math.sqrt(w)
     for lin in (blk.attn.c_qkv, blk.mlp.c_fc):
-        assert abs(float(lin.weight.std()) - 0.25 / math.sqrt(w)) < 0.025 / math.sqrt(w)
+        assert abs(float(lin.weight.detach().std()) - 0.25 / math.sqrt(w)) < 0.025 / math.sqrt(w)
     release = RDMeshDiT(dataclasses.replace(small().dit, video_init_scale=None))  # None: the release's one scale
     kv = release.backbone.resblocks[0].attn_vid.c_kv.weight
-    assert abs(float(kv.std()) - 0.25 / math.sqrt(w)) < 0.025 / math.sqrt(w)
+    assert abs(float(kv.detach().std()) - 0.25 / math.sqrt(w)) < 0.025 / math.sqrt(w)
 
 
 def test_presets_dimensions_and_token_rule():
