@@ -57,9 +57,15 @@ fi
 "$BIN/rdmesh" train vae --data "$DATA" --run "$RUN" --steps "$VAE_STEPS" --lr "$VAE_LR" --minutes "$VAE_MIN" \
     --no-sample-posterior --train-clips "$N_TRAIN" --val-clips "$N_VAL" "${INIT[@]}" $T
 "$BIN/rdmesh" train latents --data "$DATA" --run "$RUN" --train-clips "$N_TRAIN" --val-clips "$N_VAL" $T
-"$BIN/rdmesh" train dit --data "$DATA" --run "$RUN" --steps "$DIT_STEPS" --lr "$DIT_LR" --warmup 100 --batch 16 \
-    --val-every 800 --val-gen-clips 16 --minutes "$DIT_MIN" --time-power "$TIME_POWER" --train-clips "$N_TRAIN" --val-clips "$N_VAL" \
-    "${BF16[@]}" "${INIT[@]}" $T
+# one DiT + encoder stage: train_dit RUN_DIR STEPS LR MINUTES [extra options]
+train_dit() {
+    local run=$1 steps=$2 lr=$3 minutes=$4
+    shift 4
+    "$BIN/rdmesh" train dit --data "$DATA" --run "$run" --steps "$steps" --lr "$lr" --warmup 100 --batch 16 \
+        --val-every 800 --val-gen-clips 16 --minutes "$minutes" --time-power "$TIME_POWER" \
+        --train-clips "$N_TRAIN" --val-clips "$N_VAL" "${BF16[@]}" "$@" $T
+}
+train_dit "$RUN" "$DIT_STEPS" "$DIT_LR" "$DIT_MIN" "${INIT[@]}"
 FINAL=$RUN
 if [ "$DIT2_STEPS" -gt 0 ]; then
     # Stage 2: a warm restart of the DiT + encoder from stage 1's last state (fresh optimiser, a new
@@ -72,9 +78,7 @@ if [ "$DIT2_STEPS" -gt 0 ]; then
     for f in config.json prepared_train.pt prepared_val.pt prepared_test.pt latents.pt vae_best.pt vae_last.pt vae_log.jsonl; do
         if [ -e "$RUN/$f" ] && [ ! -e "$FINAL/$f" ]; then ln -s "$(cd "$RUN" && pwd)/$f" "$FINAL/$f"; fi
     done
-    "$BIN/rdmesh" train dit --data "$DATA" --run "$FINAL" --steps "$DIT2_STEPS" --lr "$DIT2_LR" --warmup 100 --batch 16 \
-        --val-every 800 --val-gen-clips 16 --minutes "$DIT2_MIN" --time-power "$TIME_POWER" --train-clips "$N_TRAIN" \
-        --val-clips "$N_VAL" --init-from "$RUN/stage1.safetensors" "${BF16[@]}" $T
+    train_dit "$FINAL" "$DIT2_STEPS" "$DIT2_LR" "$DIT2_MIN" --init-from "$RUN/stage1.safetensors"
 fi
 "$BIN/rdmesh" train bundle --run "$FINAL" -o "$OUT" --dit last
 "$BIN/rdmesh" train eval --data "$DATA" --split test --clips "$N_TEST" --weights "$OUT" \
