@@ -506,6 +506,7 @@ def refine_for_job(
     *,
     rest: np.ndarray | None = None,
     seed: int = 0,
+    restarts: int = 1,
     progress: Any = None,
 ) -> JobRefinement:
     """The pipeline's refinement step, in the model's frame.
@@ -518,6 +519,9 @@ def refine_for_job(
     ``rest`` (N, 3): the shape the rigidity terms keep and the edge distortion is measured against
     (default ``cond``). A chained window is conditioned on the previous window's pose but keeps the
     user's mesh as its rest shape, so the distortion of one window is not carried into the next.
+    ``restarts``: the refinement is run from the same start with surface samples of seeds ``seed``,
+    ``seed + 1``, ... and the result with the highest mean IoU is kept (a pose retargeting job uses 3:
+    from a far pose, the local minimum it lands in depends on the samples, docs/windows.md).
     """
     t0 = time.perf_counter()
     iou_model = np.asarray(iou_fn(model_seq), dtype=np.float64)
@@ -527,14 +531,28 @@ def refine_for_job(
     chosen = better if start == "auto" else start
     init = static if chosen == "static" else np.asarray(model_seq, dtype=np.float64)
     rest = np.asarray(cond if rest is None else rest, dtype=np.float64)
-    res = refine_sequence(rest, faces, init, masks, mode, seed=seed, progress=progress)
-    iou_after = np.asarray(iou_fn(res.frames), dtype=np.float64)
+    n = max(1, int(restarts))
+    res, iou_after, restart_iou, iterations = None, None, [], 0
+    for k in range(n):
+        def part(f: float, k: int = k) -> None:
+            if progress is not None:
+                progress((k + f) / n)
+
+        r = refine_sequence(rest, faces, init, masks, mode, seed=seed + k, progress=part)
+        iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
+        restart_iou.append(round(float(iou_r.mean()), 4))
+        iterations += r.iterations
+        if iou_after is None or iou_r.mean() > iou_after.mean():
+            res, iou_after = r, iou_r
+    assert res is not None and iou_after is not None
     used = bool(iou_after.mean() >= iou_model.mean())
     report = {
         "mode": mode if isinstance(mode, str) else "custom",
         "start": chosen,
         "used": used,
-        "iterations": res.iterations,
+        "iterations": iterations,
+        "restarts": n,
+        "restart_iou": restart_iou,
         "seconds": round(time.perf_counter() - t0, 3),
         "silhouette_iou_before": _per_frame(iou_model),
         "silhouette_iou_after": _per_frame(iou_after),

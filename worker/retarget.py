@@ -6,7 +6,8 @@ background; a single frame has no motion for background subtraction) and framed;
 repeated to T frames, i.e. a video of a subject holding the pose. Frame 1 of the model's output is
 the rectified pose, the mesh moved by the predicted jump offset onto the image's pose (the paper's
 pose rectification, which is what retargets a pose); with ``refine`` on it is pulled onto the
-image's silhouette (refinement of that one frame). Two outputs:
+image's silhouette (refinement of that one frame, :data:`IMAGE_REFINE_RESTARTS` times with different
+surface samples, the best fit kept). Two outputs:
 
 - ``posed.glb``: the input mesh in the image's pose, static (worker/posed.py);
 - ``animation.glb``: the mesh moving from its own pose to the image's over ``transition`` seconds,
@@ -47,6 +48,11 @@ from worker.pipeline import (
 
 #: Keyframe rate of the transition animation.
 TRANSITION_FPS = 30.0
+
+#: Refinement restarts of an image job (sample seeds seed, seed + 1, ...; the best fit is kept). From a far
+#: pose the fit's local minimum depends on the seed (dev clips, ``refine=full``: flamingo 0.60-0.71, robot
+#: 0.61-0.73 over seeds 0-2, docs/windows.md); one frame is cheap, so an image job refines three times.
+IMAGE_REFINE_RESTARTS = 3
 
 
 def transition_weights(seconds: float, fps: float = TRANSITION_FPS) -> tuple[np.ndarray, np.ndarray]:
@@ -111,7 +117,7 @@ def animate_image(
 
     with clock.stage("refine") as refine_progress:  # that one frame onto the image's silhouette
         posed_view, refine_report = run_refine(params, subject.vertices, faces, posed_view, framed.masks, S,
-                                               refine_progress)
+                                               refine_progress, restarts=IMAGE_REFINE_RESTARTS)
 
     with clock.stage("export"):
         times, ease = transition_weights(params.transition)

@@ -21,7 +21,7 @@ from worker.meshio import load_mesh, sample_animation
 from worker.params import AnimateParams
 from worker.pipeline import OutputPaths, animate
 from worker.posed import export_posed_glb, posed_normals
-from worker.retarget import transition_weights
+from worker.retarget import IMAGE_REFINE_RESTARTS, transition_weights
 from worker.runner import ModelRunner
 from worker.video import VideoLimits
 
@@ -212,6 +212,8 @@ def test_image_job_with_refinement_keeps_the_better_pose(runner, tmp_path, frame
     assert rf["used"] == (rf["silhouette_iou_after"]["mean"] >= rf["silhouette_iou_before"]["mean"])
     kept = rf["silhouette_iou_after"]["mean"] if rf["used"] else rf["silhouette_iou_before"]["mean"]
     assert res.report["silhouette_iou"]["mean"] == pytest.approx(kept, abs=1e-9)
+    assert rf["restarts"] == IMAGE_REFINE_RESTARTS and len(rf["restart_iou"]) == IMAGE_REFINE_RESTARTS
+    assert rf["silhouette_iou_after"]["mean"] == pytest.approx(max(rf["restart_iou"]), abs=1e-4)  # the best kept
     print(f"untrained model on the robot's first frame: posed IoU {rf['silhouette_iou_before']['mean']:.3f} -> "
           f"refined ({rf['start']}) {rf['silhouette_iou_after']['mean']:.3f}")
     assert res.frames.shape == (1, load_mesh(EXAMPLE / "mesh.glb").n_vertices, 3)  # transition 0: one keyframe

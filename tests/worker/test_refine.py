@@ -153,6 +153,29 @@ def test_job_step_keeps_the_better_start_and_falls_back(scene) -> None:
     assert job.report["silhouette_iou_after"]["mean"] < job.report["silhouette_iou_before"]["mean"]
 
 
+def test_job_step_restarts_keep_the_best_fit(scene) -> None:
+    """With ``restarts`` the step refines from the same start with seeds seed, seed + 1, ... and keeps the
+    best mean IoU: the first restart is the one-run result, and none of the others is better than the kept one."""
+    cond, faces, seq, masks = scene["cond"], scene["faces"], scene["seq"], scene["masks"]
+    shaky = seq + np.random.default_rng(1).normal(0.0, 0.05, seq.shape)
+
+    def iou_fn(x: np.ndarray) -> np.ndarray:
+        return _iou(x, faces, masks)
+
+    seen: list[float] = []
+    one = refine_for_job(cond, faces, shaky, masks, iou_fn, QUICK, "static", seed=5)
+    three = refine_for_job(cond, faces, shaky, masks, iou_fn, QUICK, "static", seed=5, restarts=3,
+                           progress=seen.append)
+    r1, r3 = one.report, three.report
+    assert r1["restarts"] == 1 and len(r1["restart_iou"]) == 1
+    assert r3["restarts"] == 3 and len(r3["restart_iou"]) == 3
+    assert r3["restart_iou"][0] == pytest.approx(r1["silhouette_iou_after"]["mean"], abs=1e-4)  # same seed
+    assert r3["silhouette_iou_after"]["mean"] == pytest.approx(max(r3["restart_iou"]), abs=1e-4)
+    assert r3["silhouette_iou_after"]["mean"] >= r1["silhouette_iou_after"]["mean"]
+    assert r3["iterations"] == 3 * r1["iterations"]
+    assert seen == sorted(seen) and seen[0] >= 0.0 and seen[-1] <= 1.0  # progress rises across the restarts
+
+
 def test_job_step_keeps_the_rest_shape_not_the_condition_pose(scene) -> None:
     """A chained window is conditioned on the previous window's pose, which may already be distorted (here:
     the bar stretched by 25 % along its length). Given the user's mesh as ``rest``, rigidity pulls the
