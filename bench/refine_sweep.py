@@ -7,8 +7,15 @@ latter (engine clips of real train-assets), report on the former.
 
     .venv/bin/python bench/refine_sweep.py data/engine16 --mode fast --set lr_global_rot=0.05
     .venv/bin/python bench/refine_sweep.py ../shared/data/dev --image   # first frame only (pose retargeting)
+    .venv/bin/python bench/refine_sweep.py data/engine24 --image --video-camera --mode full --seeds 3
 
 Prints one line per clip and the mean: EucD, EucD of frame 1, silhouette IoU, edge distortion, seconds.
+``--seeds N`` refines each clip with the surface samples of seeds 0 … N−1 and prints the means over
+seeds, the IoU's range, and the mean of each clip's best IoU (what ``restarts`` would keep): from a far
+pose the seed moves a clip's IoU by more than most setting changes (docs/windows.md, session 11), so
+compare settings over seeds. ``--video-camera`` (with ``--image``): the frame is rendered by the camera of
+the whole clip and framed by its own box, as a video's first frame used as an image (the dev clips'
+case), instead of by a camera fitted to that frame.
 """
 
 from __future__ import annotations
@@ -25,7 +32,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model.silhouette import render_framed_silhouettes, silhouette_iou  # noqa: E402
+from model.camera import fit_camera  # noqa: E402
+from model.silhouette import OVERSAMPLE, frame, render_framed_silhouettes, render_silhouettes, silhouette_iou  # noqa: E402
 from model.train.metrics import eucd_per_frame  # noqa: E402
 from model.weld import weld  # noqa: E402
 from worker.refine import edge_distortion, refine_sequence, settings  # noqa: E402
@@ -62,32 +70,47 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a RefineSettings field (Python literal), repeatable")
     ap.add_argument("--image", action="store_true", help="the first frame only")
+    ap.add_argument("--video-camera", action="store_true",
+                    help="with --image: render the frame by the whole clip's camera, framed by its own box")
+    ap.add_argument("--seeds", type=int, default=1, help="refine with seeds 0 … N-1 (means over seeds)")
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     over = {k: ast.literal_eval(v) for k, v in (s.split("=", 1) for s in a.set)}
     cfg = settings(a.mode, **over)
-    rows = []
-    for n, (name, rest, seq, faces) in enumerate(clips(a.clips)):
+    rows, best = [], []
+    for n, (name, rest, seq_all, faces) in enumerate(clips(a.clips)):
         if a.limit is not None and n >= a.limit:
             break
-        rest, seq = np.asarray(rest, np.float64), np.asarray(seq, np.float64)[:1 if a.image else None]
-        masks = render_framed_silhouettes(seq, faces, S).masks
+        rest, seq_all = np.asarray(rest, np.float64), np.asarray(seq_all, np.float64)
+        seq = seq_all[:1 if a.image else None]
+        if a.image and a.video_camera:
+            r = S * OVERSAMPLE
+            masks = frame(render_silhouettes(seq, faces, fit_camera(seq_all, size=(r, r))), S).masks
+        else:
+            masks = render_framed_silhouettes(seq, faces, S).masks
         wv, wf, inv = weld(rest, faces)  # what the pipeline refines: the welded mesh
-        t0 = time.perf_counter()
-        res = refine_sequence(wv, wf, np.repeat(wv[None], len(seq), axis=0), masks, cfg, seed=0)
-        secs = time.perf_counter() - t0
-        iou = float(silhouette_iou(render_framed_silhouettes(res.frames, wf, S).masks, masks).mean())
-        e, e1 = eucd(res.frames[:, inv], seq, rest)
         e_static, _ = eucd(np.repeat(rest[None], len(seq), axis=0), seq, rest)
-        rows.append((e_static, e, e1, iou, edge_distortion(res.frames, wv, wf), secs))
-        print(f"{name[:28]:28s} static {e_static:.3f}  EucD {e:.3f}  frame1 {e1:.3f}  IoU {iou:.3f}  "
-              f"edge {rows[-1][4]:.3f}  {secs:.1f} s", flush=True)
+        per_seed = []
+        for seed in range(a.seeds):
+            t0 = time.perf_counter()
+            res = refine_sequence(wv, wf, np.repeat(wv[None], len(seq), axis=0), masks, cfg, seed=seed)
+            secs = time.perf_counter() - t0
+            iou = float(silhouette_iou(render_framed_silhouettes(res.frames, wf, S).masks, masks).mean())
+            e, e1 = eucd(res.frames[:, inv], seq, rest)
+            per_seed.append((e_static, e, e1, iou, edge_distortion(res.frames, wv, wf), secs))
+        ps = np.array(per_seed)
+        rows.append(ps.mean(axis=0))
+        best.append(ps[:, 3].max())
+        spread = f" ({ps[:, 3].min():.3f}-{ps[:, 3].max():.3f})" if a.seeds > 1 else ""
+        m = rows[-1]
+        print(f"{name[:28]:28s} static {m[0]:.3f}  EucD {m[1]:.3f}  frame1 {m[2]:.3f}  IoU {m[3]:.3f}{spread}  "
+              f"edge {m[4]:.3f}  {m[5]:.1f} s", flush=True)
     m = np.mean(rows, axis=0)
+    extra = f"  best-of-{a.seeds} IoU {np.mean(best):.3f}" if a.seeds > 1 else ""
     print(f"{'MEAN ' + a.mode + ' ' + str(over):28s} static {m[0]:.3f}  EucD {m[1]:.3f}  frame1 {m[2]:.3f}  "
-          f"IoU {m[3]:.3f}  edge {m[4]:.3f}  {m[5]:.1f} s")
-
+          f"IoU {m[3]:.3f}  edge {m[4]:.3f}  {m[5]:.1f} s{extra}")
 
 if __name__ == "__main__":
     main()
