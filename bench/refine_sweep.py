@@ -112,5 +112,6 @@ def main() -> None:
     print(f"{'MEAN ' + a.mode + ' ' + str(over):28s} static {m[0]:.3f}  EucD {m[1]:.3f}  frame1 {m[2]:.3f}  "
           f"IoU {m[3]:.3f}  edge {m[4]:.3f}  {m[5]:.1f} s{extra}")
 
+
 if __name__ == "__main__":
     main()
