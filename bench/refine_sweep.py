@@ -8,6 +8,7 @@ latter (engine clips of real train-assets), report on the former.
     .venv/bin/python bench/refine_sweep.py data/engine16 --mode fast --set lr_global_rot=0.05
     .venv/bin/python bench/refine_sweep.py ../shared/data/dev --image   # first frame only (pose retargeting)
     .venv/bin/python bench/refine_sweep.py data/engine24 --image --video-camera --mode full --seeds 3
+    .venv/bin/python bench/refine_sweep.py data/engine24 --image --video-camera --mode full --restarts 3 --articulate
 
 Prints one line per clip and the mean: EucD, EucD of frame 1, silhouette IoU, edge distortion, seconds.
 ``--seeds N`` refines each clip with the surface samples of seeds 0 … N−1 and prints the means over
@@ -15,7 +16,9 @@ seeds, the IoU's range, and the mean of each clip's best IoU (what ``restarts`` 
 pose the seed moves a clip's IoU by more than most setting changes (docs/windows.md, session 11), so
 compare settings over seeds. ``--video-camera`` (with ``--image``): the frame is rendered by the camera of
 the whole clip and framed by its own box, as a video's first frame used as an image (the dev clips'
-case), instead of by a camera fitted to that frame.
+case), instead of by a camera fitted to that frame. ``--restarts N`` / ``--articulate``: the job's step
+(:func:`worker.refine.refine_for_job` from the static mesh) with N restarts and, for a frame, the part search
+of pose retargeting (what an image job runs).
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from model.camera import fit_camera  # noqa: E402
 from model.silhouette import OVERSAMPLE, frame, render_framed_silhouettes, render_silhouettes, silhouette_iou  # noqa: E402
 from model.train.metrics import eucd_per_frame  # noqa: E402
 from model.weld import weld  # noqa: E402
-from worker.refine import edge_distortion, refine_sequence, settings  # noqa: E402
+from worker.refine import edge_distortion, refine_for_job, refine_sequence, settings  # noqa: E402
 
 S = 128
 
@@ -73,6 +76,10 @@ def main() -> None:
     ap.add_argument("--video-camera", action="store_true",
                     help="with --image: render the frame by the whole clip's camera, framed by its own box")
     ap.add_argument("--seeds", type=int, default=1, help="refine with seeds 0 … N-1 (means over seeds)")
+    ap.add_argument("--restarts", type=int, default=1,
+                    help="the job's step (refine_for_job from the static mesh): best of N sample seeds")
+    ap.add_argument("--articulate", action="store_true",
+                    help="with --image: the job's step with the part search first (worker/pose_search.py)")
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args()
@@ -92,14 +99,24 @@ def main() -> None:
             masks = render_framed_silhouettes(seq, faces, S).masks
         wv, wf, inv = weld(rest, faces)  # what the pipeline refines: the welded mesh
         e_static, _ = eucd(np.repeat(rest[None], len(seq), axis=0), seq, rest)
+
+        def iou_fn(x: np.ndarray, wf: np.ndarray = wf, masks: np.ndarray = masks) -> np.ndarray:
+            return silhouette_iou(render_framed_silhouettes(x, wf, S).masks, masks)
+
         per_seed = []
         for seed in range(a.seeds):
             t0 = time.perf_counter()
-            res = refine_sequence(wv, wf, np.repeat(wv[None], len(seq), axis=0), masks, cfg, seed=seed)
+            start = np.repeat(wv[None], len(seq), axis=0)
+            if a.restarts > 1 or a.articulate:
+                job = refine_for_job(wv, wf, start, masks, iou_fn, cfg, "static", seed=seed, restarts=a.restarts,
+                                     articulate=a.articulate)
+                frames = start if job.frames is None else job.frames
+            else:
+                frames = refine_sequence(wv, wf, start, masks, cfg, seed=seed).frames
             secs = time.perf_counter() - t0
-            iou = float(silhouette_iou(render_framed_silhouettes(res.frames, wf, S).masks, masks).mean())
-            e, e1 = eucd(res.frames[:, inv], seq, rest)
-            per_seed.append((e_static, e, e1, iou, edge_distortion(res.frames, wv, wf), secs))
+            iou = float(silhouette_iou(render_framed_silhouettes(frames, wf, S).masks, masks).mean())
+            e, e1 = eucd(frames[:, inv], seq, rest)
+            per_seed.append((e_static, e, e1, iou, edge_distortion(frames, wv, wf), secs))
         ps = np.array(per_seed)
         rows.append(ps.mean(axis=0))
         best.append(ps[:, 3].max())

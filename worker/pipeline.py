@@ -281,19 +281,21 @@ def run_model(runner: Any, cfg: Any, params: AnimateParams, cond: np.ndarray, fa
 
 def run_refine(params: AnimateParams, cond: np.ndarray, faces: np.ndarray, seq: np.ndarray, masks: np.ndarray,
                size: int, progress: Callable[[float], None] | None = None, *,
-               rest: np.ndarray | None = None, restarts: int = 1) -> tuple[np.ndarray, dict[str, Any] | None]:
+               rest: np.ndarray | None = None, restarts: int = 1,
+               articulate: bool = False) -> tuple[np.ndarray, dict[str, Any] | None]:
     """The refine stage (``params.refine``): ``seq`` (T, M, 3) pulled onto the framed ``masks`` (T, S, S)
     -> (the sequence to export, ``report.refine`` or None when off). The model's ``seq`` comes back
     unchanged when refinement is off or did not raise the IoU. ``rest``: the shape rigidity keeps
     (default ``cond``; a chained window passes the user's mesh). ``restarts``: refinement runs with that
-    many sample seeds and keeps the best fit (:func:`worker.refine.refine_for_job`)."""
+    many sample seeds and keeps the best fit; ``articulate``: a part search first (one frame only; both
+    :func:`worker.refine.refine_for_job`)."""
     if params.refine == "off":
         return seq, None
     from worker.refine import refine_for_job
 
     rf = refine_for_job(cond, faces, seq, masks, lambda q: _silhouette_iou(q, faces, masks, size),
                         params.refine, params.refine_start, rest=rest, seed=params.seed, restarts=restarts,
-                        progress=progress)
+                        articulate=articulate, progress=progress)
     return (seq if rf.frames is None else rf.frames), rf.report
 
 

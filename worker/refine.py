@@ -75,6 +75,11 @@ class RefineSettings:
     coarse: tuple[tuple[int, int], ...] = ()
 
 
+#: After the restarts of a part-searched frame (``articulate``): up to this many rounds of a search from the
+#: best pose and a refinement after it, while a round raises the IoU by at least ``POLISH_MIN_GAIN``.
+POLISH_ROUNDS = 3
+POLISH_MIN_GAIN = 0.005
+
 MODES: dict[str, RefineSettings] = {
     "fast": RefineSettings(nodes=64, samples=1000, iters_global=30, iters=90, coarse=((16, 60),), cover_every=6),
     "full": RefineSettings(nodes=128, samples=2000, edge_subset=1000, iters_global=50, iters=200,
@@ -507,6 +512,7 @@ def refine_for_job(
     rest: np.ndarray | None = None,
     seed: int = 0,
     restarts: int = 1,
+    articulate: bool = False,
     progress: Any = None,
 ) -> JobRefinement:
     """The pipeline's refinement step, in the model's frame.
@@ -522,6 +528,9 @@ def refine_for_job(
     ``restarts``: the refinement is run from the same start with surface samples of seeds ``seed``,
     ``seed + 1``, ... and the result with the highest mean IoU is kept (a pose retargeting job uses 3:
     from a far pose, the local minimum it lands in depends on the samples, docs/windows.md).
+    ``articulate`` (a single frame only; pose retargeting): before the restarts, a search over whole-part
+    rotations (:mod:`worker.pose_search`), a ``fast`` refinement and a second search move the start out
+    of the far pose's minimum; the best pose seen on the way competes with the restarts' results.
     """
     t0 = time.perf_counter()
     iou_model = np.asarray(iou_fn(model_seq), dtype=np.float64)
@@ -532,11 +541,33 @@ def refine_for_job(
     init = static if chosen == "static" else np.asarray(model_seq, dtype=np.float64)
     rest = np.asarray(cond if rest is None else rest, dtype=np.float64)
     n = max(1, int(restarts))
-    res, iou_after, restart_iou, iterations = None, None, [], 0
+    share, tail = 0.0, 0.0  # of the progress bar: the part search before the restarts, the polish after
+    art_report: dict[str, Any] | None = None
+    extra: list[tuple[np.ndarray, np.ndarray, dict[str, float]]] = []  # candidates besides the restarts
+    iterations = 0
+    if articulate:
+        if init.shape[0] != 1:
+            raise ValueError("articulate needs a single frame (a pose retargeting job)")
+        share, tail = 0.4, 0.15
+        # From both starts when the choice is automatic: the search is greedy, so where it ends depends on
+        # where it begins, and the two starts often fit about as badly (dev robot: 0.25 and 0.24).
+        starts = {"model": np.asarray(model_seq, dtype=np.float64), "static": static} if start == "auto" else {
+            chosen: init}
+        runs = {}
+        for i, (name, x) in enumerate(starts.items()):
+            a, b = share * i / len(starts), share * (i + 1) / len(starts)
+            runs[name] = _articulate(rest, faces, x, masks, iou_fn, seed,
+                                     None if progress is None else (lambda f, a=a, b=b: progress(a + (b - a) * f)))
+        chosen = max(runs, key=lambda k: max(runs[k][2]["iou"].values()))
+        init, extra, art_report, iterations = runs[chosen]
+        art_report["start_iou"] = {k: max(r[2]["iou"].values()) for k, r in runs.items()}
+        art_report["seconds"] = round(sum(r[2]["seconds"] for r in runs.values()), 3)
+        iterations = sum(r[3] for r in runs.values())
+    res, iou_after, restart_iou = None, None, []
     for k in range(n):
         def part(f: float, k: int = k) -> None:
             if progress is not None:
-                progress((k + f) / n)
+                progress(share + (1.0 - share - tail) * (k + f) / n)
 
         r = refine_sequence(rest, faces, init, masks, mode, seed=seed + k, progress=part)
         iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
@@ -545,6 +576,32 @@ def refine_for_job(
         if iou_after is None or iou_r.mean() > iou_after.mean():
             res, iou_after = r, iou_r
     assert res is not None and iou_after is not None
+    frames_after, losses = res.frames, res.losses
+    for fr, iou_e, loss_e in extra:  # a refinement may end below its start: the best pose seen is kept
+        if iou_e.mean() > iou_after.mean():
+            frames_after, iou_after, losses = fr, iou_e, loss_e
+    if art_report is not None:  # polish: search from the best pose, refine after it; again while it gains
+        from worker.pose_search import mesh_parts, search_pose
+
+        parts = mesh_parts(rest, faces)
+        polish = []
+        for k in range(POLISH_ROUNDS):
+            before = float(iou_after.mean())
+            if progress is not None:
+                progress(1.0 - tail + tail * k / POLISH_ROUNDS)
+            sr = search_pose(frames_after[0], faces, parts, masks[0], lambda p: float(np.asarray(iou_fn(p[None]))[0]))
+            art_report["moves"] += [{**m, "stage": f"polish_{k + 1}"} for m in sr.moves]
+            art_report["candidates"] += sr.candidates
+            r = refine_sequence(rest, faces, sr.pose[None], masks, mode, seed=seed + n + k)
+            iterations += r.iterations
+            for fr, loss_e in ((sr.pose[None], losses), (r.frames, r.losses)):
+                iou_e = np.asarray(iou_fn(fr), dtype=np.float64)
+                if iou_e.mean() > iou_after.mean():
+                    frames_after, iou_after, losses = fr, iou_e, loss_e
+            polish.append(round(float(iou_after.mean()), 4))
+            if iou_after.mean() < before + POLISH_MIN_GAIN:
+                break
+        art_report["iou"]["polish"] = polish
     used = bool(iou_after.mean() >= iou_model.mean())
     report = {
         "mode": mode if isinstance(mode, str) else "custom",
@@ -558,10 +615,52 @@ def refine_for_job(
         "silhouette_iou_after": _per_frame(iou_after),
         "start_iou": {"model": float(iou_model.mean()), "static": float(iou_static.mean())},
         "edge_distortion": {"model": edge_distortion(np.asarray(model_seq, dtype=np.float64), rest, faces),
-                            "refined": edge_distortion(res.frames, rest, faces)},
-        "losses": {k: round(v, 6) for k, v in res.losses.items()},
+                            "refined": edge_distortion(frames_after, rest, faces)},
+        "losses": {k: round(v, 6) for k, v in losses.items()},
     }
-    return JobRefinement(frames=res.frames if used else None, report=report)
+    if art_report is not None:
+        report["articulate"] = art_report
+    return JobRefinement(frames=frames_after if used else None, report=report)
+
+
+def _articulate(rest: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: np.ndarray, iou_fn: Any,
+                seed: int, progress: Any) -> tuple[np.ndarray, list, dict[str, Any], int]:
+    """The part search of a single frame before its refinement (:mod:`worker.pose_search`): search, a
+    ``fast`` refinement from the best pose so far, search again. -> (the start of the restarts (1, N, 3),
+    the poses seen [(frames, per-frame IoU, losses)], ``report.refine.articulate``, iterations)."""
+    from worker.pose_search import mesh_parts, search_pose
+
+    t0 = time.perf_counter()
+    parts = mesh_parts(rest, faces)
+
+    def one(p: np.ndarray) -> float:
+        return float(np.asarray(iou_fn(p[None]), dtype=np.float64)[0])
+
+    def stage(a: float, b: float) -> Any:
+        return None if progress is None else (lambda f: progress(a + (b - a) * f))
+
+    best, best_iou = init[0], one(init[0])
+    seen: list[tuple[np.ndarray, np.ndarray, dict[str, float]]] = []
+    steps: dict[str, float] = {"start": round(best_iou, 4)}
+    moves: list[dict[str, Any]] = []
+    candidates, iterations = 0, 0
+    for name, a, b in (("search", 0.0, 0.3), ("fast", 0.3, 0.7), ("search_2", 0.7, 1.0)):
+        if name == "fast":
+            r = refine_sequence(rest, faces, best[None], masks, "fast", seed=seed, progress=stage(a, b))
+            pose, iou, losses = r.frames[0], one(r.frames[0]), r.losses
+            iterations += r.iterations
+        else:
+            sr = search_pose(best, faces, parts, masks[0], one, progress=stage(a, b))
+            pose, iou, losses = sr.pose, sr.iou, {}
+            moves += [{**m, "stage": name} for m in sr.moves]
+            candidates += sr.candidates
+        steps[name] = round(iou, 4)
+        if iou > best_iou:
+            best, best_iou = pose, iou
+            seen.append((pose[None], np.array([iou]), losses))
+    report = {"parts": len(parts), "moves": moves, "candidates": candidates, "iou": steps,
+              "seconds": round(time.perf_counter() - t0, 3)}
+    return best[None], seen, report, iterations
 
 
 def _per_frame(iou: np.ndarray) -> dict[str, Any]:

@@ -6,8 +6,11 @@ background; a single frame has no motion for background subtraction) and framed;
 repeated to T frames, i.e. a video of a subject holding the pose. Frame 1 of the model's output is
 the rectified pose, the mesh moved by the predicted jump offset onto the image's pose (the paper's
 pose rectification, which is what retargets a pose); with ``refine`` on it is pulled onto the
-image's silhouette (refinement of that one frame, :data:`IMAGE_REFINE_RESTARTS` times with different
-surface samples, the best fit kept). Two outputs:
+image's silhouette: a search over whole-part turns (:mod:`worker.pose_search`, from the model's pose and
+from the mesh's own), a ``fast`` refinement and a second search move it out of the far pose, then the
+refinement of that one frame runs :data:`IMAGE_REFINE_RESTARTS` times with different surface samples
+and a search-and-refine polish follows; the best fit seen is kept (:func:`worker.refine.refine_for_job`,
+``articulate``). Two outputs:
 
 - ``posed.glb``: the input mesh in the image's pose, static (worker/posed.py);
 - ``animation.glb``: the mesh moving from its own pose to the image's over ``transition`` seconds,
@@ -51,7 +54,8 @@ TRANSITION_FPS = 30.0
 
 #: Refinement restarts of an image job (sample seeds seed, seed + 1, ...; the best fit is kept). From a far
 #: pose the fit's local minimum depends on the seed (dev clips, ``refine=full``: flamingo 0.60-0.71, robot
-#: 0.61-0.73 over seeds 0-2, docs/windows.md); one frame is cheap, so an image job refines three times.
+#: 0.61-0.73 over seeds 0-2, docs/windows.md); one frame is cheap, so an image job refines three times
+#: (after the part search; five instead of three moved the dev figures by -0.01…+0.01, session 12).
 IMAGE_REFINE_RESTARTS = 3
 
 
@@ -117,7 +121,8 @@ def animate_image(
 
     with clock.stage("refine") as refine_progress:  # that one frame onto the image's silhouette
         posed_view, refine_report = run_refine(params, subject.vertices, faces, posed_view, framed.masks, S,
-                                               refine_progress, restarts=IMAGE_REFINE_RESTARTS)
+                                               refine_progress, restarts=IMAGE_REFINE_RESTARTS,
+                                               articulate=True)
 
     with clock.stage("export"):
         times, ease = transition_weights(params.transition)

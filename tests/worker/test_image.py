@@ -213,7 +213,10 @@ def test_image_job_with_refinement_keeps_the_better_pose(runner, tmp_path, frame
     kept = rf["silhouette_iou_after"]["mean"] if rf["used"] else rf["silhouette_iou_before"]["mean"]
     assert res.report["silhouette_iou"]["mean"] == pytest.approx(kept, abs=1e-9)
     assert rf["restarts"] == IMAGE_REFINE_RESTARTS and len(rf["restart_iou"]) == IMAGE_REFINE_RESTARTS
-    assert rf["silhouette_iou_after"]["mean"] == pytest.approx(max(rf["restart_iou"]), abs=1e-4)  # the best kept
+    art = rf["articulate"]  # the part search ran first, from both starts
+    assert set(art["start_iou"]) == {"model", "static"} and art["parts"] > 0
+    seen = rf["restart_iou"] + [art["iou"][k] for k in ("search", "fast", "search_2")] + art["iou"]["polish"]
+    assert rf["silhouette_iou_after"]["mean"] == pytest.approx(max(seen), abs=1e-4)  # the best kept
     print(f"untrained model on the robot's first frame: posed IoU {rf['silhouette_iou_before']['mean']:.3f} -> "
           f"refined ({rf['start']}) {rf['silhouette_iou_after']['mean']:.3f}")
     assert res.frames.shape == (1, load_mesh(EXAMPLE / "mesh.glb").n_vertices, 3)  # transition 0: one keyframe
