@@ -29,9 +29,9 @@ this does not call :func:`model.silhouette.render_framed_silhouettes` per candid
 9 ms per call for a 2k-vertex mesh (camera fit, argument checks, one-frame dispatch), the batch about
 2 ms per candidate (measured on the dev robot, 2 cores).
 
-Measured on the dev clips' first frames (ground-truth masks under the video's camera, refinement
-``fast`` then ``full`` after the search, seed 0; docs/windows.md, session 12): IoU flamingo / fox / robot
-/ soldier 0.768 / 0.926 / 0.862 / 0.875 against 0.700 / 0.91 / 0.695 / 0.89 for ``full`` alone.
+Measured through the job (``rdmesh eval ../shared/data/dev --image --refine full``, seeds 0-2; docs/windows.md,
+session 12): IoU flamingo / fox / robot / soldier 0.806 / 0.951 / 0.821 / 0.900 on average over the seeds,
+against 0.691 / 0.942 / 0.693 / 0.897 with the restarts alone.
 """
 
 from __future__ import annotations

@@ -530,7 +530,10 @@ def refine_for_job(
     from a far pose, the local minimum it lands in depends on the samples, docs/windows.md).
     ``articulate`` (a single frame only; pose retargeting): before the restarts, a search over whole-part
     rotations (:mod:`worker.pose_search`), a ``fast`` refinement and a second search move the start out
-    of the far pose's minimum; the best pose seen on the way competes with the restarts' results.
+    of the far pose's minimum (from both starts with ``start="auto"``, the better one kept); after them,
+    the unsearched start is refined once (seed ``seed``, so the result can only match or beat a
+    one-restart run without the search) and polish rounds (search, refine) follow while they gain. The
+    best pose seen on the way is kept.
     """
     t0 = time.perf_counter()
     iou_model = np.asarray(iou_fn(model_seq), dtype=np.float64)
@@ -559,16 +562,25 @@ def refine_for_job(
             runs[name] = _articulate(rest, faces, x, masks, iou_fn, seed,
                                      None if progress is None else (lambda f, a=a, b=b: progress(a + (b - a) * f)))
         chosen = max(runs, key=lambda k: max(runs[k][2]["iou"].values()))
+        unsearched = init  # refined once more below: a searched start can end lower than the plain one
         init, extra, art_report, iterations = runs[chosen]
         art_report["start_iou"] = {k: max(r[2]["iou"].values()) for k, r in runs.items()}
         art_report["seconds"] = round(sum(r[2]["seconds"] for r in runs.values()), 3)
         iterations = sum(r[3] for r in runs.values())
     res, iou_after, restart_iou = None, None, []
-    for k in range(n):
+    runs_n = n + 1 if articulate else n
+    for k in range(runs_n):
         def part(f: float, k: int = k) -> None:
             if progress is not None:
-                progress(share + (1.0 - share - tail) * (k + f) / n)
+                progress(share + (1.0 - share - tail) * (k + f) / runs_n)
 
+        if k == n:  # articulate: the plain refinement of the unsearched start, as without the search
+            r = refine_sequence(rest, faces, unsearched, masks, mode, seed=seed, progress=part)
+            iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
+            art_report["iou"]["unsearched"] = round(float(iou_r.mean()), 4)
+            iterations += r.iterations
+            extra.append((r.frames, iou_r, r.losses))
+            continue
         r = refine_sequence(rest, faces, init, masks, mode, seed=seed + k, progress=part)
         iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
         restart_iou.append(round(float(iou_r.mean()), 4))

@@ -215,7 +215,8 @@ def test_image_job_with_refinement_keeps_the_better_pose(runner, tmp_path, frame
     assert rf["restarts"] == IMAGE_REFINE_RESTARTS and len(rf["restart_iou"]) == IMAGE_REFINE_RESTARTS
     art = rf["articulate"]  # the part search ran first, from both starts
     assert set(art["start_iou"]) == {"model", "static"} and art["parts"] > 0
-    seen = rf["restart_iou"] + [art["iou"][k] for k in ("search", "fast", "search_2")] + art["iou"]["polish"]
+    seen = (rf["restart_iou"] + [art["iou"][k] for k in ("search", "fast", "search_2", "unsearched")]
+            + art["iou"]["polish"])
     assert rf["silhouette_iou_after"]["mean"] == pytest.approx(max(seen), abs=1e-4)  # the best kept
     print(f"untrained model on the robot's first frame: posed IoU {rf['silhouette_iou_before']['mean']:.3f} -> "
           f"refined ({rf['start']}) {rf['silhouette_iou_after']['mean']:.3f}")

@@ -98,10 +98,13 @@ def test_job_step_with_articulate_keeps_the_best_pose_seen(bent) -> None:
     print(f"bent bar: refine alone {rp['silhouette_iou_after']['mean']:.3f}, with the part search "
           f"{ra['silhouette_iou_after']['mean']:.3f} (steps {a['iou']}, {len(a['moves'])} moves)")
     kept = ra["silhouette_iou_after"]["mean"]
-    candidates = ra["restart_iou"] + [a["iou"][k] for k in ("search", "fast", "search_2")] + a["iou"]["polish"]
+    candidates = (ra["restart_iou"] + [a["iou"][k] for k in ("search", "fast", "search_2", "unsearched")]
+                  + a["iou"]["polish"])
     assert kept == pytest.approx(max(candidates), abs=1e-4)
     assert kept == pytest.approx(float(iou_fn(art.frames).mean()), abs=1e-9)
     assert kept > rp["silhouette_iou_after"]["mean"] and kept > 0.85
+    # the unsearched start refined with the same seed is the plain one-run result, so the search never loses
+    assert a["iou"]["unsearched"] == pytest.approx(rp["silhouette_iou_after"]["mean"], abs=1e-4)
     assert a["parts"] >= 4 and a["moves"] and a["candidates"] > 0
     assert seen == sorted(seen) and seen[-1] <= 1.0
     with pytest.raises(ValueError, match="single frame"):
