@@ -551,6 +551,13 @@ def refine_for_job(
     if articulate:
         if init.shape[0] != 1:
             raise ValueError("articulate needs a single frame (a pose retargeting job)")
+        from worker.pose_search import mesh_parts, search_pose
+
+        parts = mesh_parts(rest, faces)  # of the rest shape: the same for every search of the job
+
+        def one(p: np.ndarray) -> float:  # the job's IoU of one pose (N, 3)
+            return float(np.asarray(iou_fn(p[None]), dtype=np.float64)[0])
+
         share, tail = 0.4, 0.15
         # From both starts when the choice is automatic: the search is greedy, so where it ends depends on
         # where it begins, and the two starts often fit about as badly (dev robot: 0.25 and 0.24).
@@ -559,49 +566,46 @@ def refine_for_job(
         runs = {}
         for i, (name, x) in enumerate(starts.items()):
             a, b = share * i / len(starts), share * (i + 1) / len(starts)
-            runs[name] = _articulate(rest, faces, x, masks, iou_fn, seed,
+            runs[name] = _articulate(rest, faces, x, masks, parts, one, seed,
                                      None if progress is None else (lambda f, a=a, b=b: progress(a + (b - a) * f)))
         chosen = max(runs, key=lambda k: max(runs[k][2]["iou"].values()))
         unsearched = init  # refined once more below: a searched start can end lower than the plain one
-        init, extra, art_report, iterations = runs[chosen]
+        init, extra, art_report, _ = runs[chosen]
         art_report["start_iou"] = {k: max(r[2]["iou"].values()) for k, r in runs.items()}
         art_report["seconds"] = round(sum(r[2]["seconds"] for r in runs.values()), 3)
         iterations = sum(r[3] for r in runs.values())
-    res, iou_after, restart_iou = None, None, []
-    runs_n = n + 1 if articulate else n
-    for k in range(runs_n):
-        def part(f: float, k: int = k) -> None:
-            if progress is not None:
-                progress(share + (1.0 - share - tail) * (k + f) / runs_n)
+    runs_n = n + 1 if articulate else n  # articulate: the unsearched start's refinement comes last
 
-        if k == n:  # articulate: the plain refinement of the unsearched start, as without the search
-            r = refine_sequence(rest, faces, unsearched, masks, mode, seed=seed, progress=part)
-            iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
-            art_report["iou"]["unsearched"] = round(float(iou_r.mean()), 4)
-            iterations += r.iterations
-            extra.append((r.frames, iou_r, r.losses))
-            continue
-        r = refine_sequence(rest, faces, init, masks, mode, seed=seed + k, progress=part)
+    def part_of(k: int) -> Any:
+        return None if progress is None else (
+            lambda f: progress(share + (1.0 - share - tail) * (k + f) / runs_n))
+
+    res, iou_after, restart_iou = None, None, []
+    for k in range(n):
+        r = refine_sequence(rest, faces, init, masks, mode, seed=seed + k, progress=part_of(k))
         iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
         restart_iou.append(round(float(iou_r.mean()), 4))
         iterations += r.iterations
         if iou_after is None or iou_r.mean() > iou_after.mean():
             res, iou_after = r, iou_r
     assert res is not None and iou_after is not None
+    if art_report is not None:  # the plain refinement of the unsearched start, as without the search
+        r = refine_sequence(rest, faces, unsearched, masks, mode, seed=seed, progress=part_of(n))
+        iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
+        art_report["iou"]["unsearched"] = round(float(iou_r.mean()), 4)
+        iterations += r.iterations
+        extra.append((r.frames, iou_r, r.losses))
     frames_after, losses = res.frames, res.losses
     for fr, iou_e, loss_e in extra:  # a refinement may end below its start: the best pose seen is kept
         if iou_e.mean() > iou_after.mean():
             frames_after, iou_after, losses = fr, iou_e, loss_e
     if art_report is not None:  # polish: search from the best pose, refine after it; again while it gains
-        from worker.pose_search import mesh_parts, search_pose
-
-        parts = mesh_parts(rest, faces)
         polish = []
         for k in range(POLISH_ROUNDS):
             before = float(iou_after.mean())
             if progress is not None:
                 progress(1.0 - tail + tail * k / POLISH_ROUNDS)
-            sr = search_pose(frames_after[0], faces, parts, masks[0], lambda p: float(np.asarray(iou_fn(p[None]))[0]))
+            sr = search_pose(frames_after[0], faces, parts, masks[0], one)
             art_report["moves"] += [{**m, "stage": f"polish_{k + 1}"} for m in sr.moves]
             art_report["candidates"] += sr.candidates
             r = refine_sequence(rest, faces, sr.pose[None], masks, mode, seed=seed + n + k)
@@ -635,18 +639,15 @@ def refine_for_job(
     return JobRefinement(frames=frames_after if used else None, report=report)
 
 
-def _articulate(rest: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: np.ndarray, iou_fn: Any,
-                seed: int, progress: Any) -> tuple[np.ndarray, list, dict[str, Any], int]:
+def _articulate(rest: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: np.ndarray, parts: Any,
+                one: Any, seed: int, progress: Any) -> tuple[np.ndarray, list, dict[str, Any], int]:
     """The part search of a single frame before its refinement (:mod:`worker.pose_search`): search, a
-    ``fast`` refinement from the best pose so far, search again. -> (the start of the restarts (1, N, 3),
+    ``fast`` refinement from the best pose so far, search again. ``parts``: :func:`~worker.pose_search.mesh_parts`
+    of ``rest``; ``one(pose) -> float``: the job's IoU of one pose. -> (the start of the restarts (1, N, 3),
     the poses seen [(frames, per-frame IoU, losses)], ``report.refine.articulate``, iterations)."""
-    from worker.pose_search import mesh_parts, search_pose
+    from worker.pose_search import search_pose
 
     t0 = time.perf_counter()
-    parts = mesh_parts(rest, faces)
-
-    def one(p: np.ndarray) -> float:
-        return float(np.asarray(iou_fn(p[None]), dtype=np.float64)[0])
 
     def stage(a: float, b: float) -> Any:
         return None if progress is None else (lambda f: progress(a + (b - a) * f))
