@@ -29,9 +29,10 @@ this does not call :func:`model.silhouette.render_framed_silhouettes` per candid
 9 ms per call for a 2k-vertex mesh (camera fit, argument checks, one-frame dispatch), the batch about
 2 ms per candidate (measured on the dev robot, 2 cores).
 
-Measured through the job (``rdmesh eval ../shared/data/dev --image --refine full``, seeds 0-2; docs/windows.md,
-session 12): IoU flamingo / fox / robot / soldier 0.806 / 0.951 / 0.821 / 0.900 on average over the seeds,
-against 0.691 / 0.942 / 0.693 / 0.897 with the restarts alone.
+Measured through the job (``rdmesh eval ../shared/data/dev --image --refine full``, seeds 0-2; docs/windows.md):
+IoU flamingo / fox / robot / soldier 0.806 / 0.951 / 0.821 / 0.900 on average over the seeds (session 12),
+against 0.691 / 0.942 / 0.693 / 0.897 with the restarts alone; with the softer refinements after the search
+(:func:`worker.refine.after_search`, session 13) 0.823 / 0.952 / 0.850 / 0.908, every clip ≥ 0.8 at each seed.
 """
 
 from __future__ import annotations

@@ -79,6 +79,19 @@ class RefineSettings:
 #: best pose and a refinement after it, while a round raises the IoU by at least ``POLISH_MIN_GAIN``.
 POLISH_ROUNDS = 3
 POLISH_MIN_GAIN = 0.005
+#: The refinements after the part search (the restarts and the polish of ``articulate``) start from a pose
+#: already near the image: they skip the mode's coarsest pass and keep edges and nodes rigid this many times
+#: more softly. The searched pose's turned joints are stretched (linear blend), and the full rigidity pulled
+#: those limbs back off the outline. From the dev robot's searched pose (IoU 0.760), six sample seeds of
+#: ``full`` ended at 0.661-0.821 (mean 0.738), of this setting at 0.812-0.839 (mean 0.822); fox 0.898 →
+#: 0.828 / 0.908 (session 13, docs/windows.md).
+AFTER_SEARCH_SOFTER = {"w_edge": 6.0, "w_arap": 5.0}
+
+
+def after_search(cfg: RefineSettings) -> RefineSettings:
+    """The settings of a refinement that starts from a part-searched pose (:data:`AFTER_SEARCH_SOFTER`)."""
+    soft = {k: getattr(cfg, k) / f for k, f in AFTER_SEARCH_SOFTER.items()}
+    return replace(cfg, coarse=cfg.coarse[1:], **soft)
 
 MODES: dict[str, RefineSettings] = {
     "fast": RefineSettings(nodes=64, samples=1000, iters_global=30, iters=90, coarse=((16, 60),), cover_every=6),
@@ -533,7 +546,8 @@ def refine_for_job(
     of the far pose's minimum (from both starts with ``start="auto"``, the better one kept); after them,
     the unsearched start is refined once (seed ``seed``, so the result can only match or beat a
     one-restart run without the search) and polish rounds (search, refine) follow while they gain. The
-    best pose seen on the way is kept.
+    restarts and the polish refine with :func:`after_search` of ``mode`` (no coarsest pass, softer
+    rigidity), the unsearched start with ``mode`` itself. The best pose seen on the way is kept.
     """
     t0 = time.perf_counter()
     iou_model = np.asarray(iou_fn(model_seq), dtype=np.float64)
@@ -581,8 +595,10 @@ def refine_for_job(
             lambda f: progress(share + (1.0 - share - tail) * (k + f) / runs_n))
 
     res, iou_after, restart_iou = None, None, []
+    cfg = MODES[mode] if isinstance(mode, str) else mode
+    searched = after_search(cfg) if articulate else cfg
     for k in range(n):
-        r = refine_sequence(rest, faces, init, masks, mode, seed=seed + k, progress=part_of(k))
+        r = refine_sequence(rest, faces, init, masks, searched, seed=seed + k, progress=part_of(k))
         iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
         restart_iou.append(round(float(iou_r.mean()), 4))
         iterations += r.iterations
@@ -600,6 +616,8 @@ def refine_for_job(
         if iou_e.mean() > iou_after.mean():
             frames_after, iou_after, losses = fr, iou_e, loss_e
     if art_report is not None:  # polish: search from the best pose, refine after it; again while it gains
+        art_report["after_search"] = {"nodes": searched.nodes, "coarse": [list(c) for c in searched.coarse],
+                                      "w_edge": searched.w_edge, "w_arap": searched.w_arap}
         polish = []
         for k in range(POLISH_ROUNDS):
             before = float(iou_after.mean())
@@ -608,7 +626,7 @@ def refine_for_job(
             sr = search_pose(frames_after[0], faces, parts, masks[0], one)
             art_report["moves"] += [{**m, "stage": f"polish_{k + 1}"} for m in sr.moves]
             art_report["candidates"] += sr.candidates
-            r = refine_sequence(rest, faces, sr.pose[None], masks, mode, seed=seed + n + k)
+            r = refine_sequence(rest, faces, sr.pose[None], masks, searched, seed=seed + n + k)
             iterations += r.iterations
             for fr, loss_e in ((sr.pose[None], losses), (r.frames, r.losses)):
                 iou_e = np.asarray(iou_fn(fr), dtype=np.float64)

@@ -9,7 +9,8 @@ pose rectification, which is what retargets a pose); with ``refine`` on it is pu
 image's silhouette: a search over whole-part turns (:mod:`worker.pose_search`, from the model's pose and
 from the mesh's own), a ``fast`` refinement and a second search move it out of the far pose, then the
 refinement of that one frame runs :data:`IMAGE_REFINE_RESTARTS` times with different surface samples
-and a search-and-refine polish follows; the best fit seen is kept (:func:`worker.refine.refine_for_job`,
+(softer rigidity, :func:`worker.refine.after_search`) and a search-and-refine polish follows; the best fit
+seen is kept (:func:`worker.refine.refine_for_job`,
 ``articulate``). Two outputs:
 
 - ``posed.glb``: the input mesh in the image's pose, static (worker/posed.py);

@@ -13,7 +13,7 @@ import trimesh
 
 from model.silhouette import render_framed_silhouettes, silhouette_iou
 from worker.pose_search import mesh_parts, move_rotations, search_pose
-from worker.refine import refine_for_job, settings
+from worker.refine import AFTER_SEARCH_SOFTER, MODES, after_search, refine_for_job, settings
 
 S = 128
 QUICK = settings("fast", nodes=24, samples=600, edge_subset=600, iters_global=20, iters=60, coarse=())
@@ -106,7 +106,19 @@ def test_job_step_with_articulate_keeps_the_best_pose_seen(bent) -> None:
     # the unsearched start refined with the same seed is the plain one-run result, so the search never loses
     assert a["iou"]["unsearched"] == pytest.approx(rp["silhouette_iou_after"]["mean"], abs=1e-4)
     assert a["parts"] >= 4 and a["moves"] and a["candidates"] > 0
+    soft = after_search(QUICK)  # the restarts and the polish refined the searched pose with these settings
+    assert a["after_search"] == {"nodes": soft.nodes, "coarse": [], "w_edge": soft.w_edge, "w_arap": soft.w_arap}
     assert seen == sorted(seen) and seen[-1] <= 1.0
     with pytest.raises(ValueError, match="single frame"):
         refine_for_job(v, f, np.repeat(v[None], 2, axis=0), np.repeat(mask, 2, axis=0), iou_fn, QUICK, "static",
                        articulate=True)
+
+
+def test_after_search_settings_skip_the_coarsest_pass_and_soften_rigidity() -> None:
+    full = MODES["full"]
+    soft = after_search(full)
+    assert soft.coarse == full.coarse[1:] and soft.nodes == full.nodes and soft.iters == full.iters
+    assert soft.w_edge == pytest.approx(full.w_edge / AFTER_SEARCH_SOFTER["w_edge"])
+    assert soft.w_arap == pytest.approx(full.w_arap / AFTER_SEARCH_SOFTER["w_arap"])
+    assert soft.w_out == full.w_out and soft.w_cov == full.w_cov and soft.samples == full.samples
+    assert after_search(MODES["fast"]).coarse == ()
