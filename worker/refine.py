@@ -37,7 +37,8 @@ from scipy.spatial import cKDTree
 from model.camera import fit_camera
 from model.silhouette import FOREGROUND_THRESHOLD, FRAME_MARGIN, _render_sequence
 
-__all__ = ["MODES", "RefineResult", "RefineSettings", "edge_distortion", "mesh_edges", "refine_sequence"]
+__all__ = ["AFTER_SEARCH_SOFTER", "MODES", "RefineResult", "RefineSettings", "after_search", "edge_distortion",
+           "mesh_edges", "refine_sequence"]
 
 
 @dataclass(frozen=True)
@@ -83,8 +84,8 @@ POLISH_MIN_GAIN = 0.005
 #: already near the image: they skip the mode's coarsest pass and keep edges and nodes rigid this many times
 #: more softly. The searched pose's turned joints are stretched (linear blend), and the full rigidity pulled
 #: those limbs back off the outline. From the dev robot's searched pose (IoU 0.760), six sample seeds of
-#: ``full`` ended at 0.661-0.821 (mean 0.738), of this setting at 0.812-0.839 (mean 0.822); fox 0.898 →
-#: 0.828 / 0.908 (session 13, docs/windows.md).
+#: ``full`` ended at 0.661-0.821 (mean 0.738), of this setting at 0.812-0.839 (mean 0.822); from the fox's
+#: (0.898), means 0.828 and 0.908 (session 13, docs/windows.md).
 AFTER_SEARCH_SOFTER = {"w_edge": 6.0, "w_arap": 5.0}
 
 
@@ -92,6 +93,7 @@ def after_search(cfg: RefineSettings) -> RefineSettings:
     """The settings of a refinement that starts from a part-searched pose (:data:`AFTER_SEARCH_SOFTER`)."""
     soft = {k: getattr(cfg, k) / f for k, f in AFTER_SEARCH_SOFTER.items()}
     return replace(cfg, coarse=cfg.coarse[1:], **soft)
+
 
 MODES: dict[str, RefineSettings] = {
     "fast": RefineSettings(nodes=64, samples=1000, iters_global=30, iters=90, coarse=((16, 60),), cover_every=6),
