@@ -630,8 +630,9 @@ def refine_for_job(
             art_report["candidates"] += sr.candidates
             r = refine_sequence(rest, faces, sr.pose[None], masks, searched, seed=seed + n + k)
             iterations += r.iterations
-            for fr, loss_e in ((sr.pose[None], losses), (r.frames, r.losses)):
-                iou_e = np.asarray(iou_fn(fr), dtype=np.float64)
+            iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
+            # the searched pose's IoU is the search's own (the same function): no second render
+            for fr, iou_e, loss_e in ((sr.pose[None], np.array([sr.iou]), losses), (r.frames, iou_r, r.losses)):
                 if iou_e.mean() > iou_after.mean():
                     frames_after, iou_after, losses = fr, iou_e, loss_e
             polish.append(round(float(iou_after.mean()), 4))

@@ -10,8 +10,7 @@ image's silhouette: a search over whole-part turns (:mod:`worker.pose_search`, f
 from the mesh's own), a ``fast`` refinement and a second search move it out of the far pose, then the
 refinement of that one frame runs :data:`IMAGE_REFINE_RESTARTS` times with different surface samples
 (softer rigidity, :func:`worker.refine.after_search`) and a search-and-refine polish follows; the best fit
-seen is kept (:func:`worker.refine.refine_for_job`,
-``articulate``). Two outputs:
+seen is kept (:func:`worker.refine.refine_for_job`, ``articulate``). Two outputs:
 
 - ``posed.glb``: the input mesh in the image's pose, static (worker/posed.py);
 - ``animation.glb``: the mesh moving from its own pose to the image's over ``transition`` seconds,

@@ -19,11 +19,6 @@ S = 128
 QUICK = settings("fast", nodes=24, samples=600, edge_subset=600, iters_global=20, iters=60, coarse=())
 
 
-def _rot_z(deg: float) -> np.ndarray:
-    a = np.radians(deg)
-    return np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
-
-
 @pytest.fixture(scope="module")
 def bent() -> dict:
     torch.set_num_threads(1)
@@ -31,7 +26,8 @@ def bent() -> dict:
     v, f = np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64)
     right = v[:, 0] > 0.0
     pose = v.copy()
-    pose[right] = v[right] @ _rot_z(60.0).T  # the right half turned about the middle
+    turn = trimesh.transformations.rotation_matrix(np.radians(60.0), [0.0, 0.0, 1.0])[:3, :3]
+    pose[right] = v[right] @ turn.T  # the right half turned 60° about z, about the middle
     mask = render_framed_silhouettes(pose[None], f, S).masks
     return {"v": v, "f": f, "target": pose, "mask": mask}
 
