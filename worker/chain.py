@@ -22,7 +22,7 @@ window from the user's mesh gives (0.17), and every seam stayed within 2× the w
 With ``refine`` on, each window is refined against its own silhouettes before it is blended.
 
 Memory stays flat in the number of windows: the video is decoded once, window by window
-(:func:`worker.video_stream.iter_windows`), and a window's frames, masks and model tensors are
+(:func:`worker.video.stream.iter_windows`), and a window's frames, masks and model tensors are
 dropped once it is blended. What grows with the video is the output itself: the model-frame
 sequence (n × M × 3 float32, M ≤ 8,192 model vertices) and the animation (n × N × 3 float32, N the
 mesh's vertices), 12 bytes per vertex-frame each: the size of the GLB's morph targets. The preview is
@@ -86,7 +86,7 @@ def animate_chained(
 ) -> Result:
     """Animate ``mesh`` over the first ``n`` frames (> T) from ``params.start``; see the module docstring."""
     from worker.meshio import export_animated_glb
-    from worker.video_stream import iter_windows
+    from worker.video.stream import iter_windows
 
     T, S = cfg.T, cfg.image_size
     plan = plan_windows(n, T, overlap_of(params, T))
@@ -219,7 +219,7 @@ def _write_preview(path: Path, video_path: str | Path, windows: list[Window], pa
     """Second pass over the video: each window's new frames (decoded and segmented again) beside the result."""
     from worker.preview import PreviewStream
     from worker.video import segment
-    from worker.video_stream import iter_windows
+    from worker.video.stream import iter_windows
 
     stream = PreviewStream(path, seq_view, faces, box, fps=fps)
     ok = False

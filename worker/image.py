@@ -24,7 +24,9 @@ from typing import Literal
 import numpy as np
 
 from worker.errors import InvalidVideo, NoForeground
-from worker.video import Segmentation, VideoFrames, VideoLimits, _check_dims, _uniform_background, segment
+from worker.video import Segmentation, VideoFrames, VideoLimits, segment
+from worker.video.container import check_dims
+from worker.video.segment import uniform_background
 
 ImageFormat = Literal["png", "jpeg", "webp"]
 _PIL_FORMAT = {"png": "PNG", "jpeg": "JPEG", "webp": "WEBP"}
@@ -80,7 +82,7 @@ def _open(path: str | os.PathLike[str], limits: VideoLimits):  # noqa: ANN202 - 
         im.close()
         raise InvalidVideo("bad_dimensions", "the image has no pixels")
     try:
-        _check_dims(w, h, limits, "the image")
+        check_dims(w, h, limits, "the image")
     except Exception:
         im.close()
         raise
@@ -154,7 +156,7 @@ def segment_image(
     Background subtraction needs motion, which one image does not have, so ``auto`` on an image with
     neither an alpha channel nor a uniform border raises ``no_foreground/cluttered_background``.
     """
-    if mode == "auto" and clip.alpha is None and _uniform_background(clip.rgb) is None:
+    if mode == "auto" and clip.alpha is None and uniform_background(clip.rgb) is None:
         raise NoForeground(
             "cluttered_background",
             "the image has no alpha channel and no uniform background: cut the subject out (PNG/WebP with "

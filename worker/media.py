@@ -1,4 +1,4 @@
-"""What a job's "video" input is: a video (worker/video.py) or a still image (worker/image.py).
+"""What a job's "video" input is: a video (worker/video/) or a still image (worker/image.py).
 
 Both the pipeline and the upload validation ask :func:`probe_media`, so a file is read the same way
 before it is queued and when the job runs. The kind is sniffed from the bytes, never the name.

@@ -348,7 +348,7 @@ def plan_frames(video_path: str | Path, params: AnimateParams, T: int, limits: A
         return None
     if params.overlap is not None and not 1 <= params.overlap <= T // 2:
         raise InvalidParameters("overlap", f"overlap must be in [1, {T // 2}] for the model's {T}-frame window")
-    from worker.video_stream import count_frames
+    from worker.video.stream import count_frames
 
     n = count_frames(video_path, start_s=params.start, limits=limits)
     if params.max_frames is not None:

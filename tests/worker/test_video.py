@@ -1,4 +1,4 @@
-"""Tests of worker/video.py: the bad-file corpus, decoding and timestamps, segmentation."""
+"""Tests of worker/video/: the bad-file corpus, decoding and timestamps, segmentation."""
 
 from __future__ import annotations
 

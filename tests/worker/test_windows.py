@@ -9,7 +9,7 @@ from tests.conftest import ROOT
 from tests.worker.media_cases import EXAMPLE, looped_video, ping_pong
 from worker.errors import InvalidParameters
 from worker.video import read_frames
-from worker.video_stream import count_frames, iter_windows
+from worker.video.stream import count_frames, iter_windows
 from worker.windows import Stitcher, Window, crossfade_weights, plan_windows, seam_velocity, window_count
 
 VIDEOS = ROOT / "tests" / "data" / "video"

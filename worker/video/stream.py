@@ -18,7 +18,8 @@ import av
 import numpy as np
 
 from worker.errors import InvalidParameters, InvalidVideo, VideoTooLong
-from worker.video import VideoFrames, VideoLimits, _convert, _has_alpha_fmt, _opened, _output_size
+from worker.video.decode import convert_frame, has_alpha_format, opened, output_size
+from worker.video.types import VideoFrames, VideoLimits
 from worker.windows import Window
 
 _EPS_T = 1e-6
@@ -35,7 +36,7 @@ def count_frames(
     limits = limits or VideoLimits()
     if not math.isfinite(start_s) or start_s < 0:
         raise InvalidParameters("start_s", "start_s must be a finite number >= 0")
-    with _opened(path, limits) as v:  # header checks only: decoding is the reader's job
+    with opened(path, limits) as v:  # header checks only: decoding is the reader's job
         tb, origin = v.time_base, v.start_pts
         pts: list[int] = []
         untimed = 0
@@ -84,10 +85,10 @@ def iter_windows(
     if not plan:
         return
     n_plan = plan[-1].stop
-    with _opened(path, limits) as v:
+    with opened(path, limits) as v:
         v.first()
         info = v.info()
-        size = _output_size(info.width, info.height, max_output_side)
+        size = output_size(info.width, info.height, max_output_side)
         buf: list[tuple[int, float, np.ndarray, np.ndarray | None]] = []  # frames of the current window
         k = 0  # next window to yield
         offset = 0  # span index of buf[0]
@@ -97,8 +98,8 @@ def iter_windows(
                 continue
             if count >= n_plan:
                 break
-            rgb, a = _convert(frame, size)
-            if a is None and _has_alpha_fmt(frame.format):
+            rgb, a = convert_frame(frame, size)
+            if a is None and has_alpha_format(frame.format):
                 a = np.full(rgb.shape[:2], 255, np.uint8)
             buf.append((index, t, rgb, a))
             count += 1
