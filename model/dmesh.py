@@ -27,7 +27,7 @@ import numba
 import numpy as np
 import torch
 
-from model.weld import _non_degenerate, weld  # noqa: F401 - weld is re-exported
+from model.weld import non_degenerate, weld  # noqa: F401 - weld is re-exported
 
 __all__ = [
     "Normalisation",
@@ -88,7 +88,7 @@ def merge_identical_vertices_official(
     uniq, inverse = np.unique(v, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1).astype(np.int64)
     merged = inverse[f]
-    merged = np.sort(merged[_non_degenerate(merged)], axis=1)
+    merged = np.sort(merged[non_degenerate(merged)], axis=1)
     merged = np.unique(merged, axis=0) if merged.shape[0] else merged
     bounds = np.cumsum([len(x) for x in vertex_list])[:-1]
     return uniq, merged, list(np.split(inverse, bounds))

@@ -139,7 +139,7 @@ def _render_frame(buf, verts, faces, R, pos, fx, fy, cx, cy, near):
 
 
 @numba.njit(parallel=True, cache=True)
-def _render_sequence(out, seq, faces, R, pos, fx, fy, cx, cy, near):
+def rasterise_sequence(out, seq, faces, R, pos, fx, fy, cx, cy, near):
     """Rasterise every frame of ``seq`` [T,N,3] into ``out`` [T,H,W] float32, frames in parallel."""
     H, W = out.shape[1], out.shape[2]
     for t in numba.prange(seq.shape[0]):
@@ -183,7 +183,7 @@ def render_silhouettes(
     out = np.empty((s.shape[0], cam.height, cam.width), dtype=np.float32)
     R = np.ascontiguousarray(cam.rotation(), dtype=np.float64)
     pos = np.asarray(cam.position, dtype=np.float64)
-    _render_sequence(out, s, f, R, pos, fx, fy, cx, cy, cam.near)
+    rasterise_sequence(out, s, f, R, pos, fx, fy, cx, cy, cam.near)
     return out
 
 

@@ -23,7 +23,8 @@ def _check_faces(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     return faces
 
 
-def _non_degenerate(faces: np.ndarray) -> np.ndarray:
+def non_degenerate(faces: np.ndarray) -> np.ndarray:
+    """Mask (F,) of the faces whose three vertex indices differ."""
     return (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
 
 
@@ -55,5 +56,5 @@ def weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarra
     inverse[order] = rank[group]
     welded_vertices = v[np.sort(first)]
     welded_faces = inverse[f]
-    welded_faces = welded_faces[_non_degenerate(welded_faces)]
+    welded_faces = welded_faces[non_degenerate(welded_faces)]
     return welded_vertices, welded_faces, inverse

@@ -65,7 +65,8 @@ def user_errors(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
-def _existing_file(path: Path) -> Path:
+def existing_file(path: Path) -> Path:
+    """``path`` when it is a file, else the CLI's ``invalid_parameters`` error (also used by cli_animate)."""
     if not path.is_file():
         from worker.errors import InvalidParameters
 
@@ -84,7 +85,7 @@ def inspect(
     """Counts, bounding box, welded vertex count and limits of a mesh."""
     from worker.meshio import load_mesh
 
-    m = load_mesh(_existing_file(mesh), max_vertices=max_vertices)
+    m = load_mesh(existing_file(mesh), max_vertices=max_vertices)
     lo, hi = m.bbox
     doc = m.document.json
     info = {
@@ -149,7 +150,7 @@ def silhouettes(
     chroma_rgb = _parse_rgb(chroma) if chroma is not None else None
     if mode == "chroma" and chroma_rgb is None:
         raise InvalidParameters("missing_chroma", "--mode chroma needs --chroma R,G,B")
-    clip = read_frames(_existing_file(video), num_frames=frames, start_s=start, span_s=span)
+    clip = read_frames(existing_file(video), num_frames=frames, start_s=start, span_s=span)
     seg = segment(clip, mode=mode, chroma_rgb=chroma_rgb)
     try:
         framed = frame(seg.masks, size)

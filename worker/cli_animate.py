@@ -100,7 +100,7 @@ def animate(
     A video longer than the model's window (T frames) is animated in chained windows; a still image
     retargets the pose: OUT.glb moves from the mesh's pose to the image's, OUT_posed.glb holds it.
     """
-    from worker.cli import _existing_file
+    from worker.cli import existing_file
     from worker.pipeline import OutputPaths, get_runner
     from worker.pipeline import animate as run
 
@@ -124,8 +124,8 @@ def animate(
         refine=refine,
         refine_start=refine_start,
     )
-    _existing_file(mesh)
-    _existing_file(video)
+    existing_file(mesh)
+    existing_file(video)
     runner = get_runner(params.preset, params.device, weights) if weights is not None else None
     bar = _Bar(progress and sys.stderr.isatty())
     try:

@@ -203,10 +203,10 @@ def _collect(
             w = world[ni]
             if "skin" in node and "JOINTS_0" in attrs and "WEIGHTS_0" in attrs:
                 world_pos = _skin(doc, node, prim, pos, world, ni)
-                local = _transform(np.linalg.inv(w), world_pos)
+                local = transform_points(np.linalg.inv(w), world_pos)
                 rewrite = True
             else:
-                world_pos = _transform(w, pos)
+                world_pos = transform_points(w, pos)
                 local = pos
             if not np.all(np.isfinite(world_pos)):
                 raise InvalidMesh("non_finite", f"mesh {mi} primitive {pi} has NaN or infinite positions")
@@ -324,7 +324,7 @@ def _skin(
     # Vertices with no weight follow the skinned node itself (what viewers do in practice).
     lost = total_w <= 1e-12
     if np.any(lost):
-        out[lost] = _transform(world[ni], pos[lost])
+        out[lost] = transform_points(world[ni], pos[lost])
     return out
 
 
@@ -334,7 +334,7 @@ def _invertible(m: np.ndarray) -> bool:
     return bool(np.all(np.isfinite(m))) and scale > 0 and abs(float(np.linalg.det(lin))) > 1e-12 * scale**3
 
 
-def _transform(m: np.ndarray, p: np.ndarray) -> np.ndarray:
+def transform_points(m: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Apply the affine 4×4 ``m`` to points (..., 3); one 2-D matmul (a batched 3×3 one is ~10× slower)."""
     if np.array_equal(m, np.eye(4)):
         return np.array(p, dtype=np.float64)
@@ -407,7 +407,8 @@ def export_animated_glb(
 
             def delta(j: int, t: int, insts: list[PrimitiveInstance] = insts, inverse: list = inverse) -> np.ndarray:
                 inst = insts[j]  # (count, 3) float64: frame t in the primitive's local space, minus its base
-                local = _transform(inverse[j], np.asarray(frames[t, inst.start : inst.start + inst.count], np.float64))
+                frame = np.asarray(frames[t, inst.start : inst.start + inst.count], np.float64)
+                local = transform_points(inverse[j], frame)
                 return local - inst.local_positions
 
             scale = 1.0

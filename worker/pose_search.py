@@ -46,7 +46,7 @@ import numpy as np
 
 from model.camera import Camera, fit_camera
 from model.silhouette import frame, render_silhouettes, silhouette_iou
-from worker.refine import _control_nodes, _geodesic, mesh_edges
+from worker.refine import control_nodes, geodesic_distances, mesh_edges
 
 __all__ = ["ANGLES_DEG", "Parts", "SearchResult", "mesh_parts", "move_rotations", "search_pose"]
 
@@ -87,8 +87,8 @@ def mesh_parts(rest: np.ndarray, faces: np.ndarray, nodes: int = 16, neighbours:
     c = (rest - centre) / (float(np.abs(rest - centre).max()) or 1.0)
     edges = mesh_edges(faces)
     K = max(2, min(int(nodes), len(c)))
-    idx = _control_nodes(c, K)
-    D = _geodesic(c, edges, idx) if len(edges) else np.linalg.norm(c[idx][:, None] - c[None], axis=-1)
+    idx = control_nodes(c, K)
+    D = geodesic_distances(c, edges, idx) if len(edges) else np.linalg.norm(c[idx][:, None] - c[None], axis=-1)
     Dn = D[:, idx]
     spacing = float(np.sort(Dn, axis=1)[:, 1].mean()) or 1.0
     weights, bands, pairs = [], [], []

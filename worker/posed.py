@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from worker.errors import InvalidParameters
-from worker.meshio import Mesh, _transform, rewrite_glb
+from worker.meshio import Mesh, rewrite_glb, transform_points
 
 
 def posed_normals(mesh: Mesh, positions: np.ndarray) -> np.ndarray:
@@ -72,7 +72,7 @@ def export_posed_glb(source: Mesh, positions: np.ndarray, out: str | Path) -> in
             mesh = doc["meshes"][node_mesh[inst.node]]
             prim = mesh["primitives"][inst.primitive]
             inv = np.linalg.inv(inst.world)
-            local = _transform(inv, positions[inst.start : inst.start + inst.count])
+            local = transform_points(inv, positions[inst.start : inst.start + inst.count])
             attrs = prim["attributes"]
             attrs["POSITION"] = builder.add_accessor(local.astype(np.float32), "VEC3", with_bounds=True, target=34962)
             if "NORMAL" in attrs:

@@ -35,7 +35,7 @@ from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
 from model.camera import fit_camera
-from model.silhouette import FOREGROUND_THRESHOLD, FRAME_MARGIN, _render_sequence
+from model.silhouette import FOREGROUND_THRESHOLD, FRAME_MARGIN, rasterise_sequence
 
 __all__ = ["AFTER_SEARCH_SOFTER", "MODES", "RefineResult", "RefineSettings", "after_search", "edge_distortion",
            "mesh_edges", "refine_sequence"]
@@ -136,7 +136,7 @@ def edge_distortion(seq: np.ndarray, cond: np.ndarray, faces: np.ndarray) -> flo
     return float(np.mean(np.abs(lt - l0) / l0))
 
 
-def _control_nodes(cond: np.ndarray, k: int) -> np.ndarray:
+def control_nodes(cond: np.ndarray, k: int) -> np.ndarray:
     """FPS indices (k,) on the vertex positions (start at vertex 0, as model/fps.py)."""
     from model.fps import farthest_point_sampling
 
@@ -144,7 +144,7 @@ def _control_nodes(cond: np.ndarray, k: int) -> np.ndarray:
     return farthest_point_sampling(pts, None, k)[0].numpy()
 
 
-def _geodesic(cond: np.ndarray, edges: np.ndarray, sources: np.ndarray) -> np.ndarray:
+def geodesic_distances(cond: np.ndarray, edges: np.ndarray, sources: np.ndarray) -> np.ndarray:
     """Graph distances (K, N) along mesh edges from ``sources``; across components: Euclidean × 4."""
     n = cond.shape[0]
     w = np.linalg.norm(cond[edges[:, 0]] - cond[edges[:, 1]], axis=-1) + 1e-12
@@ -242,8 +242,8 @@ class _Problem:
         self.S = self.fg.shape[-1]
         edges = mesh_edges(self.faces)
         K = max(1, min(cfg.nodes, self.N))
-        self.node_idx = _control_nodes(c, K)
-        dist = _geodesic(c, edges, self.node_idx) if len(edges) else np.linalg.norm(
+        self.node_idx = control_nodes(c, K)
+        dist = geodesic_distances(c, edges, self.node_idx) if len(edges) else np.linalg.norm(
             c[self.node_idx][:, None] - c[None], axis=-1)
         W = _blend_weights(dist, cfg.blend)  # (N, K)
         self.W = torch.as_tensor(W, dtype=torch.float32)
@@ -305,7 +305,7 @@ class _Problem:
         """Binary silhouettes (T, S, S) of (normalised) vertices ``x`` (T, N, 3) in framed pixels."""
         out = np.empty((x.shape[0], self.S, self.S), dtype=np.float32)
         a, b = self.a, self.b
-        _render_sequence(out, np.ascontiguousarray(x, dtype=np.float64), self.faces,
+        rasterise_sequence(out, np.ascontiguousarray(x, dtype=np.float64), self.faces,
                          np.ascontiguousarray(self.R, dtype=np.float64), self.pos.astype(np.float64),
                          a * self.f, a * self.f, a * self.cxy[0] + b[0], a * self.cxy[1] + b[1], self.near)
         return out > 0.5
