@@ -6,7 +6,11 @@
 * ``gen_first_frame_eucd``: frame 0 of the generation (the pose rectification), and
   ``gen_jump_alignment`` the mean cosine between the generated and the true jump offset
   (:func:`~model.train.metrics.jump_alignment`: 0 when the predicted jump is unrelated to the true one);
-* ``static_eucd``: the condition mesh repeated, and ``gen_over_static`` the ratio of the two.
+* ``static_eucd``: the condition mesh repeated, and ``gen_over_static`` the ratio of the two;
+* ``by_source``: ``gen_eucd`` and ``static_eucd`` over the real-asset clips and over the procedural ones (from
+  the clip names of the data engine, :func:`clip_source`), when the split has both. The two differ in kind:
+  the procedural motions are larger, and a model can beat the static mesh on them while not on real motions
+  (model/weights/README.md, session 14).
 """
 
 from __future__ import annotations
@@ -22,6 +26,15 @@ from model.train.data import PreparedClip, collate, pooled_condition
 from model.train.generate import generate
 from model.train.metrics import eucd, first_frame_eucd, jump_alignment, static_baseline
 from model.train.vae_trainer import reconstruct
+
+
+def clip_source(name: str) -> str | None:
+    """``"real"`` or ``"procedural"`` for a data-engine clip name (``shard/i:family/kind/motion``, family ``real``
+    for the real assets), else None (toy and interim clips)."""
+    if ":" not in name:
+        return None
+    family = name.split(":", 1)[1].split("/", 1)[0]
+    return None if not family else "real" if family == "real" else "procedural"
 
 
 @torch.no_grad()
@@ -74,4 +87,11 @@ def evaluate_bundle(
         "seconds": round(time.perf_counter() - t0, 1),
     }
     res["gen_over_static"] = res["gen_eucd"] / max(res["static_eucd"], 1e-12)
+    sources = [clip_source(c.name) for c in clips]
+    if {"real", "procedural"} <= set(sources):
+        res["by_source"] = {}
+        for src in ("real", "procedural"):
+            sel = torch.tensor([s == src for s in sources])
+            res["by_source"][src] = {"clips": int(sel.sum()), "gen_eucd": float(cat["gen"][sel].mean()),
+                                     "static_eucd": float(cat["static"][sel].mean())}
     return res

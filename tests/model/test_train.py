@@ -237,6 +237,28 @@ def _as_bundle(t):
     return Bundle(t["cfg"], t["vae"], t["dit"], t["enc"], t["stats"], t["enc_cfg"])
 
 
+def test_clip_source_reads_the_data_engine_names():
+    from model.train.evaluate import clip_source
+
+    assert clip_source("shard-00000/1:real/monster/Death") == "real"
+    assert clip_source("shard-00000/0:articulated/lamp/hinge") == "procedural"
+    assert clip_source("toy3") is None and clip_source("shard-00000/2:/") is None
+
+
+def test_eval_splits_real_and_procedural_clips(trained, clips):
+    """``by_source`` is reported when the clips hold both kinds, and its two means make up the whole."""
+    b = _as_bundle(trained)
+    named = [dataclasses.replace(c, name=f"shard-00000/{i}:{'real/robot/Walk' if i % 2 else 'biped/humanoid/walk'}")
+             for i, c in enumerate(clips)]
+    res = evaluate_bundle(b, named, progress=False)
+    real, proc = res["by_source"]["real"], res["by_source"]["procedural"]
+    assert real["clips"] == 3 and proc["clips"] == 3
+    for k in ("gen_eucd", "static_eucd"):
+        assert (real[k] + proc[k]) / 2 == pytest.approx(res[k], rel=1e-5)
+    assert real["static_eucd"] != proc["static_eucd"]
+    assert "by_source" not in evaluate_bundle(b, clips, progress=False)  # toy names: no split
+
+
 def test_jump_weight_scales_only_the_jump_channels(trained, clips):
     from model.train.dit_trainer import dit_step_loss
 
