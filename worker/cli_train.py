@@ -91,13 +91,16 @@ def vae_cmd(
 
 @train_app.command("latents")
 def latents_cmd(
-    data: DataOpt, run: RunOpt = Path("runs/small"), threads: int = 2, train_clips: NTrain = None, val_clips: NVal = 32
+    data: DataOpt, run: RunOpt = Path("runs/small"), threads: int = 2, train_clips: NTrain = None, val_clips: NVal = 32,
+    stats_from: Annotated[Path | None, typer.Option(
+        help="take the latent statistics from this bundle (a warm start on a new data mix) instead of computing them",
+        exists=True, dir_okay=False)] = None,
 ) -> None:
     """Extract the latents of both splits with the best VAE and compute their statistics."""
     _threads(threads)
     from model.train.pipeline import stage_latents
 
-    typer.echo(f"wrote {stage_latents(run, data, train_clips, val_clips)}")
+    typer.echo(f"wrote {stage_latents(run, data, train_clips, val_clips, stats_from=stats_from)}")
 
 
 @train_app.command("dit")

@@ -64,15 +64,27 @@ def stage_vae(run: Path, data: str, tc: VAETrainConfig, n_train=None, n_val=None
     return train_vae(cfg, train, val, run, tc, progress)
 
 
-def stage_latents(run: Path, data: str, n_train=None, n_val=None, progress=True) -> Path:
-    """Extract latents of both splits with the best VAE and write ``latents.pt`` with their statistics."""
+def stage_latents(run: Path, data: str, n_train=None, n_val=None, progress=True,
+                  stats_from: Path | None = None) -> Path:
+    """Extract latents of both splits with the best VAE and write ``latents.pt`` with their statistics.
+
+    ``stats_from``: take the statistics from this bundle instead of the training latents, so a DiT
+    warm-started from the bundle keeps the latent scaling it was trained with when the data mix changes.
+    """
     cfg, enc = run_config(run)
     train, val = load_splits(run, data, cfg, enc, n_train, n_val, progress)
     vae = load_vae(run, cfg)
     t0 = time.perf_counter()
     lat_train = extract_latents(vae, cfg, train)
     lat_val = extract_latents(vae, cfg, val)
-    stats = latent_stats(lat_train, cfg)
+    if stats_from is not None:
+        from model.weights import load_model
+
+        stats = load_model(stats_from).stats
+        if stats is None:
+            raise ValueError(f"{stats_from} holds no latent statistics")
+    else:
+        stats = latent_stats(lat_train, cfg)
     out = run / "latents.pt"
     torch.save({"train": lat_train, "val": lat_val, "stats": stats.to_dict(),
                 "seconds": time.perf_counter() - t0}, str(out))

@@ -312,6 +312,30 @@ def test_bundle_stage_takes_the_last_or_the_best_dit(trained, tmp_path):
             assert torch.equal(b.dit.state_dict()[k], v), (which, k)
 
 
+def test_latents_stage_takes_the_statistics_of_a_bundle_when_asked(trained, tmp_path):
+    """`train latents --stats-from B`: a warm start on a new data mix keeps B's latent scaling."""
+    import json
+    import shutil
+
+    from model.flow import LatentStats
+    from model.train.pipeline import stage_latents
+
+    t = trained
+    run = tmp_path / "run"
+    shutil.copytree(t["run"], run)
+    (run / "config.json").write_text(json.dumps({"model": t["cfg"].to_dict(),
+                                                 "video": json.loads(t["enc_cfg"].to_json())}))
+    other = LatentStats.identity(t["cfg"].vae.latent_dim, t["cfg"].vae.latent_dim_x1)
+    bundle = save_bundle(tmp_path / "b.safetensors", t["cfg"], t["vae"], t["dit"], t["enc"], other,
+                         dtype=torch.float32)
+    own = torch.load(str(stage_latents(run, "toy", 4, 2, progress=False)), weights_only=True)
+    assert own["stats"] == latent_stats(own["train"], t["cfg"]).to_dict()
+    assert own["stats"] != other.to_dict()
+    taken = torch.load(str(stage_latents(run, "toy", 4, 2, progress=False, stats_from=bundle)), weights_only=True)
+    assert taken["stats"] == other.to_dict()
+    assert torch.equal(taken["train"], own["train"])
+
+
 def test_fp16_bundle_is_half_the_size(trained, tmp_path):
     t = trained
     args = (t["cfg"], t["vae"], t["dit"], t["enc"], t["stats"])
