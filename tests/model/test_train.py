@@ -290,17 +290,25 @@ def test_time_power_draws_more_times_near_the_noise_end():
     assert abs(float((u2 < 0.25).float().mean()) - 0.5) < 0.02  # P(U^2 < 1/4) = P(U < 1/2)
 
 
-def test_bundle_stage_takes_the_last_or_the_best_dit(trained, tmp_path):
+def _run_dir(t, tmp_path):
+    """A copy of the trained fixture's run directory with the config.json the stages read."""
     import json
     import shutil
 
-    from model.train.pipeline import stage_bundle
-
-    t = trained
     run = tmp_path / "run"
     shutil.copytree(t["run"], run)
     (run / "config.json").write_text(json.dumps({"model": t["cfg"].to_dict(),
                                                  "video": json.loads(t["enc_cfg"].to_json())}))
+    return run
+
+
+def test_bundle_stage_takes_the_last_or_the_best_dit(trained, tmp_path):
+    import json
+
+    from model.train.pipeline import stage_bundle
+
+    t = trained
+    run = _run_dir(t, tmp_path)
     torch.save({"stats": t["stats"].to_dict()}, str(run / "latents.pt"))
     for which in ("best", "last"):
         b = load_bundle(stage_bundle(run, tmp_path / f"{which}.safetensors", torch.float32, dit=which))
@@ -314,17 +322,11 @@ def test_bundle_stage_takes_the_last_or_the_best_dit(trained, tmp_path):
 
 def test_latents_stage_takes_the_statistics_of_a_bundle_when_asked(trained, tmp_path):
     """`train latents --stats-from B`: a warm start on a new data mix keeps B's latent scaling."""
-    import json
-    import shutil
-
     from model.flow import LatentStats
     from model.train.pipeline import stage_latents
 
     t = trained
-    run = tmp_path / "run"
-    shutil.copytree(t["run"], run)
-    (run / "config.json").write_text(json.dumps({"model": t["cfg"].to_dict(),
-                                                 "video": json.loads(t["enc_cfg"].to_json())}))
+    run = _run_dir(t, tmp_path)
     other = LatentStats.identity(t["cfg"].vae.latent_dim, t["cfg"].vae.latent_dim_x1)
     bundle = save_bundle(tmp_path / "b.safetensors", t["cfg"], t["vae"], t["dit"], t["enc"], other,
                          dtype=torch.float32)
