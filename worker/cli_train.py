@@ -2,7 +2,7 @@
 
     rdmesh train vae     --data DATA --run runs/small [--steps N --batch B --minutes M --bf16]
     rdmesh train latents --data DATA --run runs/small
-    rdmesh train dit     --data DATA --run runs/small [--steps N --batch B --minutes M --bf16]
+    rdmesh train dit     --data DATA --run runs/small [--steps N --batch B --minutes M --stop-at-step S --bf16]
     rdmesh train bundle  --run runs/small -o model/weights/small.safetensors
     rdmesh train eval    --data DATA [--weights model/weights/small.safetensors --clips 200]
 
@@ -115,6 +115,9 @@ def dit_cmd(
     val_gen_clips: int = 16,
     init_from: Annotated[str | None, typer.Option(help="warm-start a new run from a bundle's DiT + encoder")] = None,
     minutes: Annotated[float | None, typer.Option(help="stop after this many minutes (resumable)")] = None,
+    stop_at_step: Annotated[
+        int | None, typer.Option(help="stop (and checkpoint) at this step of the --steps schedule (resumable)")
+    ] = None,
     bf16: bool = False,
     time_power: Annotated[
         float, typer.Option(help="flow times u = U(0,1)^p: p > 1 trains more often near the noise end")
@@ -143,6 +146,7 @@ def dit_cmd(
         val_every=val_every,
         val_gen_clips=val_gen_clips,
         max_minutes=minutes,
+        stop_at_step=stop_at_step,
         bf16=bf16,
         time_power=time_power,
         jump_weight=jump_weight,

@@ -338,6 +338,33 @@ def test_latents_stage_takes_the_statistics_of_a_bundle_when_asked(trained, tmp_
     assert torch.equal(taken["train"], own["train"])
 
 
+def test_dit_command_stops_at_a_step_of_its_schedule(trained, tmp_path):
+    """`train dit --steps N --stop-at-step S`: S steps of N's warm-up and cosine, then the last state is saved."""
+    from typer.testing import CliRunner
+
+    from model.train.pipeline import stage_latents
+    from model.train.schedule import warmup_cosine
+    from worker.cli import app
+
+    run = _run_dir(trained, tmp_path)
+    for f in ("dit_last.pt", "dit_best.pt", "dit_log.jsonl"):
+        (run / f).unlink(missing_ok=True)
+    stage_latents(run, "toy", 4, 2, progress=False)
+    res = CliRunner().invoke(app, ["train", "dit", "--data", "toy", "--run", str(run), "--steps", "6",
+                                   "--stop-at-step", "3", "--batch", "2", "--lr", "1e-3", "--warmup", "1",
+                                   "--val-every", "3", "--val-gen-clips", "1", "--train-clips", "4",
+                                   "--val-clips", "2", "--threads", "1"])
+    assert res.exit_code == 0, res.output
+    assert load_checkpoint(run / "dit_last.pt")["step"] == 3
+    log = read_jsonl(run / "dit_log.jsonl")
+    steps = [r for r in log if r["kind"] == "train"]
+    assert [r["step"] for r in steps] == [1, 2, 3]
+    # the cosine of the 6-step schedule, not of a 3-step one
+    assert steps[-1]["lr"] == pytest.approx(warmup_cosine(2, 6, 1, 1e-3))
+    assert steps[-1]["lr"] != pytest.approx(warmup_cosine(2, 3, 1, 1e-3))
+    assert next(r for r in log if r["kind"] == "start")["train"]["stop_at_step"] == 3
+
+
 def test_fp16_bundle_is_half_the_size(trained, tmp_path):
     t = trained
     args = (t["cfg"], t["vae"], t["dit"], t["enc"], t["stats"])
