@@ -3,10 +3,12 @@
 #
 # Every step resumes: re-running after an interruption continues from the run directory's caches and
 # last checkpoints (runs/ is git-ignored). Issue 5's budget is <= 3 h of wall time on 2 CPU cores; with
-# the second DiT stage (session 10) the whole recipe takes about 3.5 h on a CPU with bf16 units, over it.
+# the second DiT stage (session 10) the recipe took about 3.5 h on a CPU with bf16 units, over it, and the
+# third stage (session 18, a real-heavy data mix) adds about 10 min of data and 900 DiT steps.
 #
 #   tools/train_small.sh                       # defaults below
-#   RUN=runs/small DATA=interim VAE_MIN=70 DIT_MIN=60 tools/train_small.sh
+#   RUN=runs/small DATA=interim VAE_MIN=70 DIT_MIN=60 DIT3_STEPS=0 tools/train_small.sh
+#   STAGE3_FROM=runs/stage2.safetensors tools/train_small.sh   # only stage 3, from a stage-2 bundle
 #
 # DATA: a dataset folder with train/, val/ and test/ splits of `rdmesh data generate` (made here first,
 # each split with its own seed, when missing), or `interim` (clips from the data engine's subject and
@@ -41,44 +43,89 @@ BF16=()
 if [ "$DIT_BF16" = 1 ]; then BF16=(--bf16); fi
 OUT=${OUT:-model/weights/small.safetensors}
 INIT_FROM=${INIT_FROM:-}      # a bundle to warm-start the VAE and the DiT from (fresh optimisers)
+# Stage 3 (session 18): a warm restart of stage 2's DiT + encoder on a data mix with REAL_SHARE3 of its
+# clips from the real animated assets (the model's gain over the static mesh was all on procedural clips,
+# session 14), keeping stage 2's VAE and latent statistics. 0 steps: none (the bundle is stage 2's).
+DIT3_STEPS=${DIT3_STEPS:-900}
+DIT3_LR=${DIT3_LR:-2e-4}
+DIT3_MIN=${DIT3_MIN:-70}
+REAL_SHARE3=${REAL_SHARE3:-0.75}
+DATA3=${DATA3:-data/generated/mix75}  # its train split is generated; val/ and test/ link to DATA's
+STAGE3_FROM=${STAGE3_FROM:-}  # a stage-2 bundle: skip stages 1-2 and run stage 3 from it
 T="--threads $THREADS"
 INIT=()
 if [ -n "$INIT_FROM" ]; then INIT=(--init-from "$INIT_FROM"); fi
 
 if [ "$DATA" != interim ]; then  # generation resumes from the shards already written
-    "$BIN/rdmesh" data generate --count "$N_TRAIN" --out "$DATA/train" --seed 1 --jobs "$JOBS"
+    if [ -z "$STAGE3_FROM" ]; then  # stage 3 trains on its own mix
+        "$BIN/rdmesh" data generate --count "$N_TRAIN" --out "$DATA/train" --seed 1 --jobs "$JOBS"
+    fi
     "$BIN/rdmesh" data generate --count "$N_VAL" --out "$DATA/val" --seed 2 --jobs "$JOBS"
     "$BIN/rdmesh" data generate --count "$N_TEST" --out "$DATA/test" --seed 3 --jobs "$JOBS"
 fi
 
-"$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split val --clips "$N_VAL" $T
-"$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split train --clips "$N_TRAIN" $T
-"$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split test --clips "$N_TEST" $T
-"$BIN/rdmesh" train vae --data "$DATA" --run "$RUN" --steps "$VAE_STEPS" --lr "$VAE_LR" --minutes "$VAE_MIN" \
-    --no-sample-posterior --train-clips "$N_TRAIN" --val-clips "$N_VAL" "${INIT[@]}" $T
-"$BIN/rdmesh" train latents --data "$DATA" --run "$RUN" --train-clips "$N_TRAIN" --val-clips "$N_VAL" $T
 # one DiT + encoder stage: train_dit RUN_DIR STEPS LR MINUTES [extra options]
 train_dit() {
     local run=$1 steps=$2 lr=$3 minutes=$4
     shift 4
-    "$BIN/rdmesh" train dit --data "$DATA" --run "$run" --steps "$steps" --lr "$lr" --warmup 100 --batch 16 \
-        --val-every 800 --val-gen-clips 16 --minutes "$minutes" --time-power "$TIME_POWER" \
+    "$BIN/rdmesh" train dit --data "${DIT_DATA:-$DATA}" --run "$run" --steps "$steps" --lr "$lr" --warmup 100 --batch 16 \
+        --val-every "${VAL_EVERY:-800}" --val-gen-clips 16 --minutes "$minutes" --time-power "$TIME_POWER" \
         --train-clips "$N_TRAIN" --val-clips "$N_VAL" "${BF16[@]}" "$@" $T
 }
-train_dit "$RUN" "$DIT_STEPS" "$DIT_LR" "$DIT_MIN" "${INIT[@]}"
-FINAL=$RUN
-if [ "$DIT2_STEPS" -gt 0 ]; then
-    # Stage 2: a warm restart of the DiT + encoder from stage 1's last state (fresh optimiser, a new
-    # warm-up and cosine), in its own run directory that shares stage 1's caches and VAE.
-    # It starts once, from wherever stage 1 stopped (its step count or its time cap); resuming stage 1
-    # later does not restart stage 2 (delete RUN/stage2 for that).
-    FINAL=$RUN/stage2
+if [ -z "$STAGE3_FROM" ]; then
+    "$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split val --clips "$N_VAL" $T
+    "$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split train --clips "$N_TRAIN" $T
+    "$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split test --clips "$N_TEST" $T
+    "$BIN/rdmesh" train vae --data "$DATA" --run "$RUN" --steps "$VAE_STEPS" --lr "$VAE_LR" --minutes "$VAE_MIN" \
+        --no-sample-posterior --train-clips "$N_TRAIN" --val-clips "$N_VAL" "${INIT[@]}" $T
+    "$BIN/rdmesh" train latents --data "$DATA" --run "$RUN" --train-clips "$N_TRAIN" --val-clips "$N_VAL" $T
+    train_dit "$RUN" "$DIT_STEPS" "$DIT_LR" "$DIT_MIN" "${INIT[@]}"
+    FINAL=$RUN
+    if [ "$DIT2_STEPS" -gt 0 ]; then
+        # Stage 2: a warm restart of the DiT + encoder from stage 1's last state (fresh optimiser, a new
+        # warm-up and cosine), in its own run directory that shares stage 1's caches and VAE.
+        # It starts once, from wherever stage 1 stopped (its step count or its time cap); resuming stage 1
+        # later does not restart stage 2 (delete RUN/stage2 for that).
+        FINAL=$RUN/stage2
+        mkdir -p "$FINAL"
+        "$BIN/rdmesh" train bundle --run "$RUN" -o "$RUN/stage1.safetensors" --dit last
+        for f in config.json prepared_train.pt prepared_val.pt prepared_test.pt latents.pt vae_best.pt vae_last.pt vae_log.jsonl; do
+            if [ -e "$RUN/$f" ] && [ ! -e "$FINAL/$f" ]; then ln -s "$(cd "$RUN" && pwd)/$f" "$FINAL/$f"; fi
+        done
+        train_dit "$FINAL" "$DIT2_STEPS" "$DIT2_LR" "$DIT2_MIN" --init-from "$RUN/stage1.safetensors"
+    fi
+    "$BIN/rdmesh" train bundle --run "$FINAL" -o "$FINAL/stage2.safetensors" --dit last
+    STAGE3_FROM=$FINAL/stage2.safetensors
+elif [ "$DIT3_STEPS" -le 0 ]; then
+    echo "STAGE3_FROM is set but DIT3_STEPS is 0: nothing to train" >&2
+    exit 2
+fi
+if [ "$DIT3_STEPS" -gt 0 ]; then
+    if [ "$DATA" = interim ]; then echo "stage 3 needs generated data (DATA=interim: set DIT3_STEPS=0)" >&2; exit 2; fi
+    "$BIN/rdmesh" data generate --count "$N_TRAIN" --out "$DATA3/train" --seed 1 --jobs "$JOBS" \
+        --real-share "$REAL_SHARE3"
+    for split in val test; do
+        if [ ! -e "$DATA3/$split" ]; then ln -s "$(cd "$DATA/$split" && pwd)" "$DATA3/$split"; fi
+    done
+    # Its own run directory: the same held-out caches, the new training clips, and the VAE and
+    # latent statistics read back from the stage-2 bundle (so it depends on that file only).
+    FINAL=$RUN/stage3
     mkdir -p "$FINAL"
-    "$BIN/rdmesh" train bundle --run "$RUN" -o "$RUN/stage1.safetensors" --dit last
-    for f in config.json prepared_train.pt prepared_val.pt prepared_test.pt latents.pt vae_best.pt vae_last.pt vae_log.jsonl; do
+    for f in config.json prepared_val.pt prepared_test.pt; do
         if [ -e "$RUN/$f" ] && [ ! -e "$FINAL/$f" ]; then ln -s "$(cd "$RUN" && pwd)/$f" "$FINAL/$f"; fi
     done
-    train_dit "$FINAL" "$DIT2_STEPS" "$DIT2_LR" "$DIT2_MIN" --init-from "$RUN/stage1.safetensors"
+    "$BIN/rdmesh" train prepare --data "$DATA3" --run "$FINAL" --split val --clips "$N_VAL" $T
+    "$BIN/rdmesh" train prepare --data "$DATA3" --run "$FINAL" --split train --clips "$N_TRAIN" $T
+    if [ ! -e "$FINAL/vae_last.pt" ]; then
+        "$BIN/rdmesh" train vae --data "$DATA3" --run "$FINAL" --steps 0 --init-from "$STAGE3_FROM" \
+            --no-sample-posterior --train-clips "$N_TRAIN" --val-clips "$N_VAL" $T
+    fi
+    if [ ! -e "$FINAL/latents.pt" ]; then
+        "$BIN/rdmesh" train latents --data "$DATA3" --run "$FINAL" --train-clips "$N_TRAIN" \
+            --val-clips "$N_VAL" --stats-from "$STAGE3_FROM" $T
+    fi
+    DIT_DATA=$DATA3 VAL_EVERY=300 train_dit "$FINAL" "$DIT3_STEPS" "$DIT3_LR" "$DIT3_MIN" \
+        --init-from "$STAGE3_FROM"
 fi
 "$BIN/rdmesh" train bundle --run "$FINAL" -o "$OUT" --dit last
 "$BIN/rdmesh" train eval --data "$DATA" --split test --clips "$N_TEST" --weights "$OUT" \

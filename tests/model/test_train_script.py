@@ -1,0 +1,51 @@
+"""`make train`'s script, run for real at a toy size: its third stage from the bundled weights.
+
+`tools/train_small.sh` chains the `rdmesh` commands; this runs its stage-3 path (the real-heavy data mix,
+session 18) end to end with a handful of generated clips and two DiT steps, and checks what the stage
+promises: its own mix with the val/test splits of the main data linked in, the stage-2 bundle's VAE and
+latent statistics kept, the DiT trained from the stage-2 DiT, the held-out evaluation written.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from model.train.bundle import load_bundle
+from worker.pipeline import BUNDLED_WEIGHTS
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_stage_three_trains_from_a_stage_two_bundle(tmp_path: Path) -> None:
+    env = dict(os.environ, BIN=str(Path(sys.executable).parent), RUN=str(tmp_path / "run"),
+               DATA=str(tmp_path / "data"), DATA3=str(tmp_path / "mix"), OUT=str(tmp_path / "out.safetensors"),
+               JOBS="1", THREADS="2", N_TRAIN="6", N_VAL="2", N_TEST="2", DIT3_STEPS="2", DIT3_LR="0.05",
+               STAGE3_FROM=str(BUNDLED_WEIGHTS))
+    res = subprocess.run(["bash", str(ROOT / "tools/train_small.sh")], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=600, stdin=subprocess.DEVNULL)
+    assert res.returncode == 0, res.stderr[-4000:]
+
+    mix = tmp_path / "mix"
+    assert json.loads((mix / "train/dataset.json").read_text())["config"]["mix"]["real"] == 0.75
+    for split in ("val", "test"):
+        assert (mix / split).is_symlink() and (mix / split).resolve() == (tmp_path / "data" / split).resolve()
+    assert not (tmp_path / "data/train").exists()  # stages 1-2 (and their training data) were skipped
+
+    before, after = load_bundle(BUNDLED_WEIGHTS), load_bundle(tmp_path / "out.safetensors")
+    for name, t in before.vae.state_dict().items():
+        assert torch.equal(t, after.vae.state_dict()[name]), name
+    for key, t in before.stats.to_dict().items():
+        assert torch.equal(torch.as_tensor(t), torch.as_tensor(after.stats.to_dict()[key])), key
+    moved = [n for n, t in before.dit.state_dict().items() if not torch.equal(t, after.dit.state_dict()[n])]
+    assert moved, "stage 3 did not train the DiT"
+
+    log = [json.loads(line) for line in (tmp_path / "run/stage3/dit_log.jsonl").read_text().splitlines()]
+    assert max(r["step"] for r in log if r["kind"] == "train") == 2
+    report = json.loads((tmp_path / "run/stage3/eval.json").read_text())
+    assert report["clips"] == 2 and set(report["by_source"]) <= {"real", "procedural"}
