@@ -3,12 +3,14 @@
 #
 # Every step resumes: re-running after an interruption continues from the run directory's caches and
 # last checkpoints (runs/ is git-ignored). Issue 5's budget is <= 3 h of wall time on 2 CPU cores; with
-# the second DiT stage (session 10) the recipe took about 3.5 h on a CPU with bf16 units, over it, and the
-# third stage (session 18, a real-heavy data mix) adds about 10 min of data and 900 DiT steps.
+# the second DiT stage (session 10) the recipe takes about 3.5 h on a CPU with bf16 units, over it. An
+# optional third stage (session 18, a real-heavy data mix; off by default, so the default run reproduces
+# the bundle) adds about 32 min: 3 min of data and 900 DiT steps.
 #
 #   tools/train_small.sh                       # defaults below
-#   RUN=runs/small DATA=interim VAE_MIN=70 DIT_MIN=60 DIT3_STEPS=0 tools/train_small.sh
-#   STAGE3_FROM=runs/stage2.safetensors tools/train_small.sh   # only stage 3, from a stage-2 bundle
+#   RUN=runs/small DATA=interim VAE_MIN=70 DIT_MIN=60 tools/train_small.sh
+#   DIT3_STEPS=900 tools/train_small.sh        # with the third stage
+#   DIT3_STEPS=900 STAGE3_FROM=runs/stage2.safetensors tools/train_small.sh   # only stage 3, from a stage-2 bundle
 #
 # DATA: a dataset folder with train/, val/ and test/ splits of `rdmesh data generate` (made here first,
 # each split with its own seed, when missing), or `interim` (clips from the data engine's subject and
@@ -45,13 +47,24 @@ OUT=${OUT:-model/weights/small.safetensors}
 INIT_FROM=${INIT_FROM:-}      # a bundle to warm-start the VAE and the DiT from (fresh optimisers)
 # Stage 3 (session 18): a warm restart of stage 2's DiT + encoder on a data mix with REAL_SHARE3 of its
 # clips from the real animated assets (the model's gain over the static mesh was all on procedural clips,
-# session 14), keeping stage 2's VAE and latent statistics. 0 steps: none (the bundle is stage 2's).
-DIT3_STEPS=${DIT3_STEPS:-900}
+# session 14), keeping stage 2's VAE and latent statistics. 0 steps (the default): none, the bundle is stage
+# 2's. Session 18 measured it with 900 steps and did not bundle it: better on real motion (dev clips 1.00x
+# static against 1.09x), worse on the held-out split (0.908x against 0.882x) and on pose retargeting of the
+# dev flamingo (IoU 0.79 against 0.84; model/weights/README.md).
+DIT3_STEPS=${DIT3_STEPS:-0}
 DIT3_LR=${DIT3_LR:-2e-4}
 DIT3_MIN=${DIT3_MIN:-70}
 REAL_SHARE3=${REAL_SHARE3:-0.75}
 DATA3=${DATA3:-data/generated/mix75}  # its train split is generated; val/ and test/ link to DATA's
 STAGE3_FROM=${STAGE3_FROM:-}  # a stage-2 bundle: skip stages 1-2 and run stage 3 from it
+if [ -n "$STAGE3_FROM" ] && [ "$DIT3_STEPS" -le 0 ]; then
+    echo "STAGE3_FROM is set but DIT3_STEPS is 0: nothing to train (set DIT3_STEPS)" >&2
+    exit 2
+fi
+if [ "$DIT3_STEPS" -gt 0 ] && [ "$DATA" = interim ]; then
+    echo "stage 3 needs generated data (DATA=interim: leave DIT3_STEPS at 0)" >&2
+    exit 2
+fi
 T="--threads $THREADS"
 INIT=()
 if [ -n "$INIT_FROM" ]; then INIT=(--init-from "$INIT_FROM"); fi
@@ -94,14 +107,12 @@ if [ -z "$STAGE3_FROM" ]; then
         done
         train_dit "$FINAL" "$DIT2_STEPS" "$DIT2_LR" "$DIT2_MIN" --init-from "$RUN/stage1.safetensors"
     fi
-    "$BIN/rdmesh" train bundle --run "$FINAL" -o "$FINAL/stage2.safetensors" --dit last
-    STAGE3_FROM=$FINAL/stage2.safetensors
-elif [ "$DIT3_STEPS" -le 0 ]; then
-    echo "STAGE3_FROM is set but DIT3_STEPS is 0: nothing to train" >&2
-    exit 2
+    if [ "$DIT3_STEPS" -gt 0 ]; then
+        "$BIN/rdmesh" train bundle --run "$FINAL" -o "$FINAL/stage2.safetensors" --dit last
+        STAGE3_FROM=$FINAL/stage2.safetensors
+    fi
 fi
 if [ "$DIT3_STEPS" -gt 0 ]; then
-    if [ "$DATA" = interim ]; then echo "stage 3 needs generated data (DATA=interim: set DIT3_STEPS=0)" >&2; exit 2; fi
     "$BIN/rdmesh" data generate --count "$N_TRAIN" --out "$DATA3/train" --seed 1 --jobs "$JOBS" \
         --real-share "$REAL_SHARE3"
     for split in val test; do

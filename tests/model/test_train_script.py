@@ -1,9 +1,10 @@
-"""`make train`'s script, run for real at a toy size: its third stage from the bundled weights.
+"""`make train`'s script, run for real at a toy size: its optional third stage from the bundled weights.
 
 `tools/train_small.sh` chains the `rdmesh` commands; this runs its stage-3 path (the real-heavy data mix,
-session 18) end to end with a handful of generated clips and two DiT steps, and checks what the stage
-promises: its own mix with the val/test splits of the main data linked in, the stage-2 bundle's VAE and
-latent statistics kept, the DiT trained from the stage-2 DiT, the held-out evaluation written.
+session 18; off unless ``DIT3_STEPS`` is set) end to end with a handful of generated clips and two DiT steps,
+and checks what the stage promises: its own mix with the val/test splits of the main data linked in, the
+stage-2 bundle's VAE and latent statistics kept, the DiT trained from the stage-2 DiT, the held-out
+evaluation written.
 """
 
 from __future__ import annotations
@@ -22,13 +23,22 @@ from worker.pipeline import BUNDLED_WEIGHTS
 ROOT = Path(__file__).resolve().parents[2]
 
 
+def _script(env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["bash", str(ROOT / "tools/train_small.sh")], cwd=ROOT, env=dict(os.environ, **env),
+                          capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
+
+
+def test_stage_three_alone_needs_its_step_count(tmp_path: Path) -> None:
+    res = _script({"STAGE3_FROM": str(BUNDLED_WEIGHTS), "RUN": str(tmp_path / "run"), "DATA": str(tmp_path / "d")})
+    assert res.returncode == 2 and "DIT3_STEPS" in res.stderr
+    assert not (tmp_path / "d").exists() and not (tmp_path / "run").exists()  # refused before any work
+
+
 def test_stage_three_trains_from_a_stage_two_bundle(tmp_path: Path) -> None:
-    env = dict(os.environ, BIN=str(Path(sys.executable).parent), RUN=str(tmp_path / "run"),
-               DATA=str(tmp_path / "data"), DATA3=str(tmp_path / "mix"), OUT=str(tmp_path / "out.safetensors"),
-               JOBS="1", THREADS="2", N_TRAIN="6", N_VAL="2", N_TEST="2", DIT3_STEPS="2", DIT3_LR="0.05",
-               STAGE3_FROM=str(BUNDLED_WEIGHTS))
-    res = subprocess.run(["bash", str(ROOT / "tools/train_small.sh")], cwd=ROOT, env=env, capture_output=True,
-                         text=True, timeout=600, stdin=subprocess.DEVNULL)
+    res = _script(dict(BIN=str(Path(sys.executable).parent), RUN=str(tmp_path / "run"), DATA=str(tmp_path / "data"),
+                       DATA3=str(tmp_path / "mix"), OUT=str(tmp_path / "out.safetensors"), JOBS="1", THREADS="2",
+                       N_TRAIN="6", N_VAL="2", N_TEST="2", DIT3_STEPS="2", DIT3_LR="0.05",
+                       STAGE3_FROM=str(BUNDLED_WEIGHTS)))
     assert res.returncode == 0, res.stderr[-4000:]
 
     mix = tmp_path / "mix"

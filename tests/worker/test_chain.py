@@ -140,9 +140,11 @@ def test_window_one_is_the_one_window_job_and_iou_matches_single_runs(chained, b
         lines.append(f"window {w['index']}: IoU chained {a.mean():.3f}, one window {b.mean():.3f}; "
                      f"per-frame |difference| mean {np.abs(d).mean():.3f}, max {np.abs(d).max():.3f}, "
                      f"frames within 0.05: {np.mean(np.abs(d) <= 0.05):.0%}")
-    alld = np.abs(np.concatenate(deltas))
+    signed = np.concatenate(deltas)
+    alld = np.abs(signed)
     lines.append(f"all windows: mean |difference| {alld.mean():.3f}, max {alld.max():.3f}, "
-                 f"frames within 0.05: {np.mean(alld <= 0.05):.0%}")
+                 f"frames within 0.05: {np.mean(alld <= 0.05):.0%} ({int(np.sum(signed < -0.05))} of {signed.size} "
+                 f"window-frames chained worse by more, {int(np.sum(signed > 0.05))} better by more)")
     print("\n" + "\n".join(lines))
     assert alld.mean() <= 0.05
 
