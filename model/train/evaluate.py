@@ -7,10 +7,10 @@
   ``gen_jump_alignment`` the mean cosine between the generated and the true jump offset
   (:func:`~model.train.metrics.jump_alignment`: 0 when the predicted jump is unrelated to the true one);
 * ``static_eucd``: the condition mesh repeated, and ``gen_over_static`` the ratio of the two;
-* ``by_source``: ``gen_eucd`` and ``static_eucd`` over the real-asset clips and over the procedural ones (from
-  the clip names of the data engine, :func:`clip_source`), when the split has both. The two differ in kind:
-  the procedural motions are larger, and a model can beat the static mesh on them while not on real motions
-  (model/weights/README.md, session 14).
+* ``by_source``: ``gen_eucd`` and ``static_eucd``, and their first frames, over the real-asset clips and over the
+  procedural ones (from the clip names of the data engine, :func:`clip_source`), when the split has both. The
+  two differ in kind: the procedural motions are larger, and a model can beat the static mesh on them while not
+  on real motions (model/weights/README.md, session 14).
 """
 
 from __future__ import annotations
@@ -26,6 +26,10 @@ from model.train.data import PreparedClip, collate, pooled_condition
 from model.train.generate import generate
 from model.train.metrics import eucd, first_frame_eucd, jump_alignment, static_baseline
 from model.train.vae_trainer import reconstruct
+
+#: The figures of ``by_source``: its key -> the per-clip series it averages.
+_BY_SOURCE = {"gen_eucd": "gen", "static_eucd": "static", "gen_first_frame_eucd": "first",
+              "static_first_frame_eucd": "first_static"}
 
 
 def clip_source(name: str) -> str | None:
@@ -92,6 +96,6 @@ def evaluate_bundle(
         res["by_source"] = {}
         for src in ("real", "procedural"):
             sel = torch.tensor([s == src for s in sources])
-            res["by_source"][src] = {"clips": int(sel.sum()), "gen_eucd": float(cat["gen"][sel].mean()),
-                                     "static_eucd": float(cat["static"][sel].mean())}
+            res["by_source"][src] = {"clips": int(sel.sum()), **{
+                out: float(cat[key][sel].mean()) for out, key in _BY_SOURCE.items()}}
     return res

@@ -253,7 +253,7 @@ def test_eval_splits_real_and_procedural_clips(trained, clips):
     res = evaluate_bundle(b, named, progress=False)
     real, proc = res["by_source"]["real"], res["by_source"]["procedural"]
     assert real["clips"] == 3 and proc["clips"] == 3
-    for k in ("gen_eucd", "static_eucd"):
+    for k in ("gen_eucd", "static_eucd", "gen_first_frame_eucd", "static_first_frame_eucd"):
         assert (real[k] + proc[k]) / 2 == pytest.approx(res[k], rel=1e-5)
     assert real["static_eucd"] != proc["static_eucd"]
     assert "by_source" not in evaluate_bundle(b, clips, progress=False)  # toy names: no split
