@@ -125,6 +125,9 @@ def test_window_one_is_the_one_window_job_and_iou_matches_single_runs(chained, b
     rep = res.report
     deltas = []
     lines = []
+    reported = np.array(rep["silhouette_iou"]["per_frame"])  # each output frame: its owner window's IoU
+    own = [0] + [w["start_frame"] + (w["overlap"] + 1) // 2 for w in rep["windows"][1:]] + [len(reported)]
+    per_output = np.zeros(len(reported))
     for w in rep["windows"]:
         p = AnimateParams(steps=STEPS, preview=False, windows="single", start=w["start_s"], max_frames=w["frames"])
         single = animate(EXAMPLE / "mesh.glb", ten_seconds, p, OutputPaths.in_dir(tmp_path / f"w{w['index']}"),
@@ -137,6 +140,9 @@ def test_window_one_is_the_one_window_job_and_iou_matches_single_runs(chained, b
         b = np.array(single.report["silhouette_iou"]["per_frame"])
         d = a - b
         deltas.append(d)
+        k, s0 = w["index"] - 1, w["start_frame"]
+        np.testing.assert_allclose(reported[own[k] : own[k + 1]], a[own[k] - s0 : own[k + 1] - s0], atol=1e-4)
+        per_output[own[k] : own[k + 1]] = d[own[k] - s0 : own[k + 1] - s0]
         lines.append(f"window {w['index']}: IoU chained {a.mean():.3f}, one window {b.mean():.3f}; "
                      f"per-frame |difference| mean {np.abs(d).mean():.3f}, max {np.abs(d).max():.3f}, "
                      f"frames within 0.05: {np.mean(np.abs(d) <= 0.05):.0%}")
@@ -145,6 +151,9 @@ def test_window_one_is_the_one_window_job_and_iou_matches_single_runs(chained, b
     lines.append(f"all windows: mean |difference| {alld.mean():.3f}, max {alld.max():.3f}, "
                  f"frames within 0.05: {np.mean(alld <= 0.05):.0%} ({int(np.sum(signed < -0.05))} of {signed.size} "
                  f"window-frames chained worse by more, {int(np.sum(signed > 0.05))} better by more)")
+    lines.append(f"per output frame (its owner window, {len(per_output)} frames): max |difference| "
+                 f"{np.abs(per_output).max():.3f}, frames within 0.05: {np.mean(np.abs(per_output) <= 0.05):.0%} "
+                 f"({int(np.sum(per_output < -0.05))} chained worse by more, {int(np.sum(per_output > 0.05))} better)")
     print("\n" + "\n".join(lines))
     assert alld.mean() <= 0.05
 
