@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 
 from model.train.bundle import load_bundle
+from worker.assets import default_assets_root
 from worker.pipeline import BUNDLED_WEIGHTS
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -42,7 +43,9 @@ def test_stage_three_trains_from_a_stage_two_bundle(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr[-4000:]
 
     mix = tmp_path / "mix"
-    assert json.loads((mix / "train/dataset.json").read_text())["config"]["mix"]["real"] == 0.75
+    # the real-heavy share where the real assets are beside the checkout (else the engine makes procedural clips only)
+    real = 0.75 if (default_assets_root() / "manifest.json").exists() else None
+    assert json.loads((mix / "train/dataset.json").read_text())["config"]["mix"].get("real") == real
     for split in ("val", "test"):
         assert (mix / split).is_symlink() and (mix / split).resolve() == (tmp_path / "data" / split).resolve()
     assert not (tmp_path / "data/train").exists()  # stages 1-2 (and their training data) were skipped
