@@ -85,6 +85,14 @@ train_dit() {
         --val-every "${VAL_EVERY:-800}" --val-gen-clips 16 --minutes "$minutes" --time-power "$TIME_POWER" \
         --train-clips "$N_TRAIN" --val-clips "$N_VAL" "${BF16[@]}" "$@" $T
 }
+# link_from_run DIR FILE...: link RUN's FILEs into a later stage's run directory (those present, not already there)
+link_from_run() {
+    local dir=$1 f
+    shift
+    for f in "$@"; do
+        if [ -e "$RUN/$f" ] && [ ! -e "$dir/$f" ]; then ln -s "$(cd "$RUN" && pwd)/$f" "$dir/$f"; fi
+    done
+}
 if [ -z "$STAGE3_FROM" ]; then
     "$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split val --clips "$N_VAL" $T
     "$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split train --clips "$N_TRAIN" $T
@@ -102,9 +110,8 @@ if [ -z "$STAGE3_FROM" ]; then
         FINAL=$RUN/stage2
         mkdir -p "$FINAL"
         "$BIN/rdmesh" train bundle --run "$RUN" -o "$RUN/stage1.safetensors" --dit last
-        for f in config.json prepared_train.pt prepared_val.pt prepared_test.pt latents.pt vae_best.pt vae_last.pt vae_log.jsonl; do
-            if [ -e "$RUN/$f" ] && [ ! -e "$FINAL/$f" ]; then ln -s "$(cd "$RUN" && pwd)/$f" "$FINAL/$f"; fi
-        done
+        link_from_run "$FINAL" config.json prepared_train.pt prepared_val.pt prepared_test.pt latents.pt \
+            vae_best.pt vae_last.pt vae_log.jsonl
         train_dit "$FINAL" "$DIT2_STEPS" "$DIT2_LR" "$DIT2_MIN" --init-from "$RUN/stage1.safetensors"
     fi
     if [ "$DIT3_STEPS" -gt 0 ]; then
@@ -122,9 +129,7 @@ if [ "$DIT3_STEPS" -gt 0 ]; then
     # latent statistics read back from the stage-2 bundle (so it depends on that file only).
     FINAL=$RUN/stage3
     mkdir -p "$FINAL"
-    for f in config.json prepared_val.pt prepared_test.pt; do
-        if [ -e "$RUN/$f" ] && [ ! -e "$FINAL/$f" ]; then ln -s "$(cd "$RUN" && pwd)/$f" "$FINAL/$f"; fi
-    done
+    link_from_run "$FINAL" config.json prepared_val.pt  # the held-out evaluation below caches in RUN itself
     "$BIN/rdmesh" train prepare --data "$DATA3" --run "$FINAL" --split val --clips "$N_VAL" $T
     "$BIN/rdmesh" train prepare --data "$DATA3" --run "$FINAL" --split train --clips "$N_TRAIN" $T
     if [ ! -e "$FINAL/vae_last.pt" ]; then
