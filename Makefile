@@ -7,7 +7,7 @@ VALIDATOR := tools/gltf-validator/node_modules/gltf-validator/package.json
 WEB := service/static/vendor/three/VERSION
 DEMO_OUT ?= out/demo
 
-.PHONY: demo test test-all lint bench train validator web openapi bad-files clean
+.PHONY: demo test test-all lint bench train train-gpu validator web openapi bad-files clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -53,6 +53,10 @@ bench: $(STAMP)
 ## train: reproduce model/weights/small.safetensors from scratch on the CPU (resumable)
 train: $(STAMP)
 	tools/train_small.sh
+
+## train-gpu: train the base preset on one CUDA GPU in one run (~9 min; tools/train_gpu.sh, .whl from tools/gpu_wheels.sh)
+train-gpu:
+	tools/train_gpu.sh
 
 openapi: $(STAMP)
 	$(BIN)/python -m service.openapi > openapi.yaml

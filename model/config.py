@@ -244,6 +244,23 @@ def small() -> ModelConfig:
     )
 
 
+def base() -> ModelConfig:
+    """The GPU-trained preset (issue 5): ``small``'s design and inputs, about 1.8× its parameters.
+
+    Same token rule, frames, framing, silhouette encoder and sampler as :func:`small`, so the two are
+    trained by the same entry point (``rdmesh train … --preset base --device cuda``, tools/train_gpu.sh)
+    and served by the same pipeline. Wider and deeper where small is short: the VAE (0.129 reconstruction
+    EucD on the held-out split, model/weights/README.md) gets dim 128, 4+4 blocks and 48/12/48 latents,
+    the DiT width 256 over 6 layers. 17.9 M parameters, 35.7 MB in fp16 (small: 10.2 M, 20.4 MB).
+    """
+    s = small()
+    vae = dataclasses.replace(s.vae, dim=128, enc_depth=4, dec_depth=4, latent_dim=48, latent_dim_x1=12,
+                              heads=4, dim_head=32)
+    dit = dataclasses.replace(s.dit, width=256, layers=6, heads=8, input_channels=vae.latent_channels,
+                              output_channels=vae.latent_channels)
+    return dataclasses.replace(s, name="base", vae=vae, dit=dit)
+
+
 def fixture() -> ModelConfig:
     """The tiny configuration of the official parity fixtures (tests/fixtures/official/configs.json)."""
     return ModelConfig(
@@ -269,11 +286,11 @@ def fixture() -> ModelConfig:
     )
 
 
-PRESETS = {"official": official, "small": small, "fixture": fixture}
+PRESETS = {"official": official, "small": small, "base": base, "fixture": fixture}
 
 
 def preset(name: str) -> ModelConfig:
-    """A named preset: ``official``, ``small`` or ``fixture``."""
+    """A named preset: ``official``, ``small``, ``base`` or ``fixture``."""
     try:
         return PRESETS[name]()
     except KeyError:

@@ -58,6 +58,12 @@ class LatentStats:
     def to_dict(self) -> dict[str, list[float]]:
         return {k: getattr(self, k).tolist() for k in _STAT_KEYS}
 
+    def to(self, device: torch.device | str) -> LatentStats:
+        """The same statistics on ``device`` (``self`` when they are already there)."""
+        if self.f0_mean.device == torch.device(device):
+            return self
+        return LatentStats(**{k: getattr(self, k).to(device) for k in _STAT_KEYS})
+
     def _parts(self, x: torch.Tensor):
         L = self.f0_mean.numel()
         L1 = self.f1_mean.numel()

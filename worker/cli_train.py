@@ -1,6 +1,7 @@
-"""``rdmesh train …``: train the ``small`` model on the synthetic data engine, bundle and evaluate it.
+"""``rdmesh train …``: train a model (the ``small`` preset unless ``--preset``) on the synthetic data engine,
+bundle and evaluate it, on the CPU or a CUDA GPU (``--device``, default ``auto``).
 
-    rdmesh train vae     --data DATA --run runs/small [--steps N --batch B --minutes M --bf16]
+    rdmesh train vae     --data DATA --run runs/small [--steps N --batch B --minutes M --bf16 --preset P]
     rdmesh train latents --data DATA --run runs/small
     rdmesh train dit     --data DATA --run runs/small [--steps N --batch B --minutes M --stop-at-step S --bf16]
     rdmesh train bundle  --run runs/small -o model/weights/small.safetensors
@@ -18,18 +19,44 @@ from typing import Annotated
 
 import typer
 
-train_app = typer.Typer(help="Train, bundle and evaluate the small model.", no_args_is_help=True)
+train_app = typer.Typer(help="Train, bundle and evaluate a model (CPU or CUDA).", no_args_is_help=True)
 
 DataOpt = Annotated[str, typer.Option("--data", help="data directory (rdmesh data generate) or 'toy'")]
 RunOpt = Annotated[Path, typer.Option("--run", help="run directory (checkpoints, logs, caches)")]
 NTrain = Annotated[int | None, typer.Option("--train-clips", help="use at most this many training clips")]
 NVal = Annotated[int | None, typer.Option("--val-clips", help="use at most this many validation clips")]
+FitProbe = Annotated[int, typer.Option(
+    "--fit-probe", help="with --minutes: time this many steps, then fit --steps to the budget (a GPU)")]
+DeviceOpt = Annotated[str, typer.Option(
+    "--device", help="auto (a CUDA GPU when torch sees one, else the CPU), cpu or cuda[:i]")]
+PresetOpt = Annotated[str | None, typer.Option(
+    "--preset", help="model preset of a new run (small, base, ...; default small); a run keeps its own")]
 
 
 def _threads(n: int) -> None:
     import torch
 
     torch.set_num_threads(n)
+
+
+def _device(name: str) -> str:
+    """``--device`` checked before any work: a CUDA device where torch sees none is a usage error."""
+    from model.train.device import resolve_device
+
+    try:
+        return str(resolve_device(name))
+    except (ValueError, RuntimeError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="--device") from None
+
+
+def _run_config(run: Path, preset: str | None):
+    """The run's configs (``--preset`` for a new run), a wrong or unknown preset being a usage error."""
+    from model.train.pipeline import run_config
+
+    try:
+        return run_config(run, preset)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--preset") from None
 
 
 @train_app.command("prepare")
@@ -39,14 +66,15 @@ def prepare_cmd(
     split: str = "train",
     clips: int = 256,
     threads: int = 2,
+    preset: PresetOpt = None,
+    jobs: Annotated[int, typer.Option(help="preparing processes (each clip single-threaded)")] = 1,
 ) -> None:
     """Generate / read and prepare a split once, into the run's cache (later stages reuse it)."""
     _threads(threads)
-    from model.train.pipeline import run_config
     from model.train.sources import prepared_split
 
-    cfg, enc = run_config(run)
-    items = prepared_split(data, split, cfg, enc.pool, run, clips)
+    cfg, enc = _run_config(run, preset)
+    items = prepared_split(data, split, cfg, enc.pool, run, clips, jobs=jobs)
     n = [it.n_vertices for it in items]
     typer.echo(f"{split}: {len(items)} clips, vertices {min(n)}..{max(n)} (mean {sum(n) / len(n):.0f})")
 
@@ -68,9 +96,14 @@ def vae_cmd(
     threads: int = 2,
     train_clips: NTrain = None,
     val_clips: NVal = 32,
+    device: DeviceOpt = "auto",
+    preset: PresetOpt = None,
+    fit_probe: FitProbe = 0,
 ) -> None:
     """Train (or resume) the VAE."""
     _threads(threads)
+    device = _device(device)
+    _run_config(run, preset)
     from model.train.pipeline import stage_vae
     from model.train.vae_trainer import VAETrainConfig
 
@@ -85,8 +118,10 @@ def vae_cmd(
         seed=seed,
         sample_posterior=sample_posterior,
         init_from=init_from,
+        device=device,
+        fit_probe=fit_probe,
     )
-    stage_vae(run, data, tc, train_clips, val_clips)
+    stage_vae(run, data, tc, train_clips, val_clips, preset_name=preset)
 
 
 @train_app.command("latents")
@@ -95,12 +130,14 @@ def latents_cmd(
     stats_from: Annotated[Path | None, typer.Option(
         help="take the latent statistics from this bundle (a warm start on a new data mix) instead of computing them",
         exists=True, dir_okay=False)] = None,
+    device: DeviceOpt = "auto",
 ) -> None:
     """Extract the latents of both splits with the best VAE and compute their statistics."""
     _threads(threads)
+    device = _device(device)
     from model.train.pipeline import stage_latents
 
-    typer.echo(f"wrote {stage_latents(run, data, train_clips, val_clips, stats_from=stats_from)}")
+    typer.echo(f"wrote {stage_latents(run, data, train_clips, val_clips, stats_from=stats_from, device=device)}")
 
 
 @train_app.command("dit")
@@ -132,9 +169,12 @@ def dit_cmd(
     threads: int = 2,
     train_clips: NTrain = None,
     val_clips: NVal = 32,
+    device: DeviceOpt = "auto",
+    fit_probe: FitProbe = 0,
 ) -> None:
     """Train (or resume) the DiT together with the silhouette video encoder."""
     _threads(threads)
+    device = _device(device)
     from model.train.dit_trainer import DiTTrainConfig
     from model.train.pipeline import stage_dit
 
@@ -153,6 +193,8 @@ def dit_cmd(
         new_lr_scale=new_lr_scale,
         seed=seed,
         init_from=init_from,
+        device=device,
+        fit_probe=fit_probe,
     )
     stage_dit(run, data, tc, train_clips, val_clips)
 
@@ -189,9 +231,11 @@ def eval_cmd(
     threads: int = 2,
     cache: Annotated[Path | None, typer.Option(help="cache directory for prepared clips")] = None,
     out: Annotated[Path | None, typer.Option("-o", "--out", help="also write the figures as JSON")] = None,
+    device: DeviceOpt = "auto",
 ) -> None:
     """The acceptance figures (EucD) of a bundle on held-out clips."""
     _threads(threads)
+    device = _device(device)
     from model.train.bundle import load_bundle
     from model.train.evaluate import evaluate_bundle
     from model.train.sources import prepared_split
@@ -200,7 +244,7 @@ def eval_cmd(
     bundle = load_bundle(weights or BUNDLED_SMALL)
     items = prepared_split(data, split, bundle.config, bundle.video_config.pool, cache, clips)
     res = evaluate_bundle(bundle, items, batch_size=batch, steps=steps, guidance_scale=guidance, seed=seed,
-                          noise_scale=noise_scale)
+                          noise_scale=noise_scale, device=device)
     res.update(
         {
             "weights": str(weights or BUNDLED_SMALL),
@@ -209,6 +253,7 @@ def eval_cmd(
             "steps": steps or bundle.config.sampler.steps,
             "guidance": bundle.config.sampler.guidance_scale if guidance is None else guidance,
             "noise_scale": bundle.config.sampler.noise_scale if noise_scale is None else noise_scale,
+            "device": device,
         }
     )
     text = json.dumps(res, indent=1)

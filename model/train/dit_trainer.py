@@ -25,10 +25,10 @@ from model.dit import RDMeshDiT
 from model.flow import LatentStats
 from model.train.checkpoint import JSONLLogger, last_val_step, load_checkpoint, save_checkpoint
 from model.train.data import PreparedClip, collate, pooled_condition
+from model.train.device import autocast, device_name, resolve_device
 from model.train.generate import generate
 from model.train.metrics import eucd, first_frame_eucd, jump_alignment
-from model.train.schedule import warmup_cosine
-from model.train.vae_trainer import autocast
+from model.train.schedule import StepFitter, warmup_cosine
 from model.vae import RDMeshVAE
 from model.video import SilhouetteEncoder, SilhouetteEncoderConfig
 from model.video.silhouette_encoder import ADDED_PREFIX
@@ -62,6 +62,10 @@ class DiTTrainConfig:
     # learning-rate factor of the inputs a warm start adds at zero (the encoder's ``cond_*`` embeddings):
     # Adam moves a weight by about lr per step, so at the warm start's small lr they would barely grow
     new_lr_scale: float = 1.0
+    device: str = "cpu"  # "cpu", "cuda[:i]" or "auto" (model.train.device.resolve_device)
+    # > 0 (with max_minutes): fit ``steps`` to the time budget from this many timed steps
+    # (model.train.schedule.StepFitter); the fitted count is logged and kept on resume
+    fit_probe: int = 0
 
 
 def flow_times(b: int, tc: DiTTrainConfig, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -83,15 +87,19 @@ def dit_step_loss(
     cond_pooled: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """x_start: (B, K, C) rescaled latents, pooled: (B, T, s, s), cond_pooled: (B, s, s) the condition
-    meshes' silhouettes (an encoder with ``cond_image``) -> batch-mean flow losses."""
-    b = x_start.shape[0]
+    meshes' silhouettes (an encoder with ``cond_image``) -> batch-mean flow losses.
+
+    Runs on ``x_start``'s device; the random draws come from the (CPU) ``generator`` whatever the device."""
+    b, dev = x_start.shape[0], x_start.device
     if drop is None:
         drop = torch.rand(b, generator=generator) < tc.p_drop_video
     if noise is None:
         noise = torch.randn(x_start.shape, generator=generator)
     if u is None:
         u = flow_times(b, tc, generator)
-    with autocast(tc.bf16):
+    drop, noise, u, pooled = drop.to(dev), noise.to(dev), u.to(dev), pooled.to(dev)
+    cond_pooled = None if cond_pooled is None else cond_pooled.to(dev)
+    with autocast(tc.bf16, dev):
         tokens = encoder.forward_pooled(pooled, cond_pooled)
         out = flow.rf_training_loss(
             lambda x, t, v: dit(x, t, v).float(),
@@ -125,11 +133,12 @@ def validate_dit(
     (``val_cond``: the clips' pooled condition silhouettes, for an encoder with ``cond_image``)."""
     dit.eval()
     encoder.eval()
+    dev = next(dit.parameters()).device
     g = torch.Generator().manual_seed(1234)
     losses, jump = [], []
     for i in range(0, len(val_clips), tc.batch_size):
         items = val_clips[i : i + tc.batch_size]
-        x = stats.scale(val_latents[i : i + len(items)])
+        x = stats.scale(val_latents[i : i + len(items)]).to(dev)
         pooled = torch.stack([it.pooled for it in items]).float() / 255.0
         n = len(items)
         out = dit_step_loss(
@@ -146,7 +155,7 @@ def validate_dit(
         for i in range(0, min(gen_clips, len(val_clips)), 8):
             j = min(i + 8, gen_clips)
             b = collate(val_clips[i:j])
-            tokens = encoder.forward_pooled(b.pooled, None if val_cond is None else val_cond[i:j])
+            tokens = encoder.forward_pooled(b.pooled.to(dev), None if val_cond is None else val_cond[i:j].to(dev))
             pred = generate(cfg, vae, dit, encoder, stats, b.cond, b.valid_mask, b.graph, tokens, seed=0)
             e.append(eucd(pred, b.seq, b.cond, b.valid_mask))
             f.append(first_frame_eucd(pred, b.seq, b.cond, b.valid_mask))
@@ -177,8 +186,9 @@ def train_dit(
     run = Path(run_dir)
     last, best = run / "dit_last.pt", run / "dit_best.pt"
     log = JSONLLogger(run / "dit_log.jsonl")
-    vae.eval().requires_grad_(False)
-    dit, encoder = RDMeshDiT(cfg.dit), SilhouetteEncoder(enc_cfg)
+    device = resolve_device(tc.device)
+    vae.eval().requires_grad_(False).to(device)
+    dit, encoder = RDMeshDiT(cfg.dit).to(device), SilhouetteEncoder(enc_cfg).to(device)
     params = list(dit.parameters()) + list(encoder.parameters())
     new = [p for m in encoder.added_inputs() for p in m.parameters()] if tc.init_from else []
     old = [p for p in params if all(p is not q for q in new)]
@@ -186,6 +196,7 @@ def train_dit(
     opt = torch.optim.AdamW(groups, lr=tc.lr, weight_decay=tc.weight_decay)
     gen = torch.Generator().manual_seed(tc.seed)
     step, best_score, elapsed = 0, float("inf"), 0.0
+    fitted_total = None
     train_cond = val_cond = None
     if enc_cfg.cond_image:  # rendered once: (n, s, s) uint8 / float
         train_cond = (pooled_condition(train, enc_cfg.image_size, enc_cfg.pool) * 255).round().to(torch.uint8)
@@ -197,6 +208,7 @@ def train_dit(
         opt.load_state_dict(st["optim"])
         gen.set_state(st["generator"])
         step, best_score, elapsed = st["step"], st["best_score"], st["elapsed_s"]
+        fitted_total = st.get("total_steps")
         log.log("resume", step=step)
     else:
         if tc.init_from:
@@ -209,39 +221,44 @@ def train_dit(
             if unexpected or any(not k.startswith(ADDED_PREFIX) for k in missing):
                 raise ValueError(f"encoder of {tc.init_from} does not fit: missing {missing}, unexpected {unexpected}")
         log.log("start", config=cfg.to_dict(), encoder=dataclasses.asdict(enc_cfg),
-                train=dataclasses.asdict(tc), n_train=len(train), n_val=len(val))
+                train=dataclasses.asdict(tc), n_train=len(train), n_val=len(val), device=device_name(device))
         if tc.init_from and val:
             # the warm start is a candidate too: a run that never beats it keeps it as its best
             v = validate_dit(cfg, vae, dit, encoder, stats, val_latents, val, tc.val_gen_clips, tc, val_cond)
             log.log("val", step=0, elapsed_s=0.0, **v)
             best_score = v.get("gen_eucd", v["flow_loss"])
             save_checkpoint(best, {"dit": dit.state_dict(), "encoder": encoder.state_dict(), "step": 0, "val": v})
-    x_train = stats.scale(train_latents)
+    x_train = stats.scale(train_latents).to(device)
 
     def state() -> dict:
         return {"dit": dit.state_dict(), "encoder": encoder.state_dict(), "optim": opt.state_dict(),
                 "generator": gen.get_state(), "step": step, "best_score": best_score,
-                "elapsed_s": elapsed, "config": cfg.to_json(), "encoder_config": enc_cfg.to_json()}
+                "elapsed_s": elapsed, "config": cfg.to_json(), "encoder_config": enc_cfg.to_json(),
+                "total_steps": fitter.total if fitter.fitted else None}
 
+    fitter = StepFitter(tc.steps, tc.max_minutes, tc.fit_probe)
+    if fitted_total is not None:
+        fitter.total, fitter.fitted = int(fitted_total), True
     t_call = time.perf_counter()
     t_mark = t_call
-    bar = tqdm(total=tc.steps, initial=step, desc="dit", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=fitter.total, initial=step, desc="dit", disable=not progress, dynamic_ncols=True)
     dit.train()
     encoder.train()
     try:
-        while step < tc.steps:
+        while step < fitter.total:
             if tc.max_minutes is not None and time.perf_counter() - t_call > 60 * tc.max_minutes:
                 log.log("time_limit", step=step)
                 break
             if tc.stop_at_step is not None and step >= tc.stop_at_step:
                 break
-            lr = warmup_cosine(step, tc.steps, tc.warmup, tc.lr, tc.min_lr_ratio)
+            lr = warmup_cosine(step, fitter.total, tc.warmup, tc.lr, tc.min_lr_ratio)
             for g in opt.param_groups:
                 g["lr"] = lr * g.get("lr_scale", 1.0)
             idx = torch.randint(len(train), (tc.batch_size,), generator=gen)
-            pooled = torch.stack([train[i].pooled for i in idx.tolist()]).float() / 255.0
+            pooled = torch.stack([train[i].pooled for i in idx.tolist()]).to(device).float() / 255.0
             cond_pooled = None if train_cond is None else train_cond[idx].float() / 255.0
-            losses = dit_step_loss(dit, encoder, cfg, x_train[idx], pooled, tc, generator=gen, cond_pooled=cond_pooled)
+            x_start = x_train[idx.to(device)]
+            losses = dit_step_loss(dit, encoder, cfg, x_start, pooled, tc, generator=gen, cond_pooled=cond_pooled)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             gnorm = torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)
@@ -250,11 +267,14 @@ def train_dit(
             now = time.perf_counter()
             elapsed += now - t_mark
             t_mark = now
+            if (fit := fitter.update(step, elapsed)) is not None:
+                log.log("fit_steps", step=step, total_steps=fit, budget_minutes=tc.max_minutes)
+                bar.total = fit
             rec = {k: round(float(v.detach()), 6) for k, v in losses.items()}
             log.log("train", step=step, lr=lr, grad_norm=float(gnorm), elapsed_s=round(elapsed, 1), **rec)
             bar.update(1)
             bar.set_postfix(loss=f"{rec['loss']:.4f}")
-            if step % tc.val_every == 0 or step == tc.steps:
+            if step % tc.val_every == 0 or step == fitter.total:
                 v = validate_dit(cfg, vae, dit, encoder, stats, val_latents, val, tc.val_gen_clips, tc, val_cond)
                 log.log("val", step=step, elapsed_s=round(elapsed, 1), **v)
                 score = v.get("gen_eucd", v["flow_loss"])
@@ -265,7 +285,7 @@ def train_dit(
                 t_mark = time.perf_counter()
             if step % tc.ckpt_every == 0:
                 save_checkpoint(last, state())
-        if step > 0 and step % tc.val_every != 0 and step != tc.steps and last_val_step(log) != step:
+        if step > 0 and step % tc.val_every != 0 and step != fitter.total and last_val_step(log) != step:
             v = validate_dit(cfg, vae, dit, encoder, stats, val_latents, val, tc.val_gen_clips, tc, val_cond)
             log.log("val", step=step, elapsed_s=round(elapsed, 1), **v)
             score = v.get("gen_eucd", v["flow_loss"])

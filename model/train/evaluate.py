@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from model.train.bundle import Bundle
 from model.train.data import PreparedClip, collate, pooled_condition
+from model.train.device import resolve_device
 from model.train.generate import generate
 from model.train.metrics import eucd, first_frame_eucd, jump_alignment, static_baseline
 from model.train.vae_trainer import reconstruct
@@ -52,9 +53,14 @@ def evaluate_bundle(
     seed: int = 0,
     progress: bool = True,
     noise_scale: float | None = None,
+    device: str = "cpu",
 ) -> dict[str, float]:
-    """Mean figures over ``clips`` (and the wall time)."""
+    """Mean figures over ``clips`` (and the wall time); the networks run on ``device`` (the bundle's
+    networks are moved there), the figures are computed on the CPU."""
     cfg = bundle.config
+    dev = resolve_device(device)
+    for net in (bundle.vae, bundle.dit, bundle.video_encoder):
+        net.to(dev)
     rec, rec1, gen, first, align, static, first_static = [], [], [], [], [], [], []
     enc_cfg = bundle.video_encoder.cfg
     t0 = time.perf_counter()
@@ -64,9 +70,9 @@ def evaluate_bundle(
         r = reconstruct(bundle.vae, cfg, b)
         rec.append(eucd(r, b.seq, b.cond, m))
         rec1.append(first_frame_eucd(r, b.seq, b.cond, m))
-        cond_pooled = (pooled_condition(clips[i : i + batch_size], enc_cfg.image_size, enc_cfg.pool)
+        cond_pooled = (pooled_condition(clips[i : i + batch_size], enc_cfg.image_size, enc_cfg.pool).to(dev)
                        if enc_cfg.cond_image else None)
-        tokens = bundle.video_encoder.forward_pooled(b.pooled, cond_pooled)
+        tokens = bundle.video_encoder.forward_pooled(b.pooled.to(dev), cond_pooled)
         pred = generate(cfg, bundle.vae, bundle.dit, bundle.video_encoder, bundle.stats, b.cond, m, b.graph,
                         tokens, steps=steps, guidance_scale=guidance_scale, seed=seed + i,
                         noise_scale=noise_scale)

@@ -36,14 +36,21 @@ def generate(
     noise_scale: float | None = None,
 ) -> torch.Tensor:
     """cond: (B, N, 3) normalised condition meshes, video_tokens: (B, L, V) from ``encoder`` ->
-    generated sequences (B, T, N, 3) in the normalised space. Deterministic for a fixed ``seed``."""
+    generated sequences (B, T, N, 3) in the normalised space. Deterministic for a fixed ``seed``.
+
+    Runs on the DiT's device (the inputs are moved there, the start noise drawn on the CPU) and returns
+    on ``cond``'s."""
     s = cfg.sampler
     k = cfg.num_tokens(int(valid_mask.sum(-1).max()))
+    home, dev = cond.device, next(dit.parameters()).device
+    cond, valid_mask, video_tokens, stats = cond.to(dev), valid_mask.to(dev), video_tokens.to(dev), stats.to(dev)
+    graph = NeighbourGraph(**{f: None if getattr(graph, f) is None else getattr(graph, f).to(dev)
+                              for f in ("dense", "index", "weight")})
     x0_raw, e0, _ = vae.encode_geometry(cond, valid_mask, graph, k)
     x0 = (x0_raw - stats.f0_mean) / stats.f0_std  # (B, K, L) rescaled geometry latent
     gen = torch.Generator().manual_seed(seed)
     tau = s.noise_scale if noise_scale is None else noise_scale
-    noise = tau * torch.randn((cond.shape[0], k, dit.cfg.output_channels), generator=gen)
+    noise = (tau * torch.randn((cond.shape[0], k, dit.cfg.output_channels), generator=gen)).to(dev)
     res = flow.sample(
         dit,
         x0,
@@ -55,4 +62,4 @@ def generate(
     )
     latent = stats.unscale(res.samples)  # (B, K, C) raw latent
     latent = torch.cat([x0_raw, latent[..., x0_raw.shape[-1] :]], dim=-1)
-    return vae.decode(latent, cond, e0).recon
+    return vae.decode(latent, cond, e0).recon.to(home)

@@ -14,6 +14,7 @@ import torch
 from model.config import ModelConfig
 from model.flow import LatentStats
 from model.train.data import PreparedClip, collate
+from model.train.device import batch_to
 from model.vae import RDMeshVAE
 
 
@@ -21,17 +22,19 @@ from model.vae import RDMeshVAE
 def extract_latents(
     vae: RDMeshVAE, cfg: ModelConfig, clips: Sequence[PreparedClip], batch_size: int = 8
 ) -> torch.Tensor:
-    """Posterior-mean latents of ``clips``: (n, K, 2L+L1) float32 (K tokens, fixed per preset)."""
+    """Posterior-mean latents of ``clips``: (n, K, 2L+L1) float32 on the CPU (K tokens, fixed per preset),
+    computed on the VAE's device."""
     vae.eval()
+    dev = next(vae.parameters()).device
     out = []
     for i in range(0, len(clips), batch_size):
         items = clips[i : i + batch_size]
         # token count per clip, as at inference (one mesh at a time): K depends on N only via the rule
         for n_group in _group_by_tokens(items, cfg):
-            b = collate(n_group)
+            b = batch_to(collate(n_group), dev)
             k = cfg.num_tokens(int(b.valid_mask.sum(-1).max()))
             enc = vae.encode(b.pc, b.valid_mask, b.graph, k, sample_posterior=False)
-            out.extend(torch.cat([enc.x0, enc.mean_x1, enc.mean_xt], dim=-1).unbind(0))
+            out.extend(torch.cat([enc.x0, enc.mean_x1, enc.mean_xt], dim=-1).cpu().unbind(0))
     return torch.stack(out)
 
 

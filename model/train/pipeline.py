@@ -18,6 +18,7 @@ from model.flow import LatentStats
 from model.train.bundle import save_bundle
 from model.train.checkpoint import load_checkpoint, read_jsonl
 from model.train.data import PreparedClip
+from model.train.device import resolve_device
 from model.train.dit_trainer import DiTTrainConfig, train_dit
 from model.train.latents import extract_latents, latent_stats
 from model.train.sources import prepared_split
@@ -26,13 +27,19 @@ from model.vae import RDMeshVAE
 from model.video import SilhouetteEncoder, SilhouetteEncoderConfig, silhouette_encoder_config
 
 
-def run_config(run: Path, preset_name: str = "small") -> tuple[ModelConfig, SilhouetteEncoderConfig]:
-    """The model and encoder configs of a run (the preset's; stored on first use)."""
+def run_config(run: Path, preset_name: str | None = None) -> tuple[ModelConfig, SilhouetteEncoderConfig]:
+    """The model and encoder configs of a run: the preset's (``small`` unless named), stored on first use.
+
+    A run keeps the preset it started with: naming another one for an existing run is an error.
+    """
     path = run / "config.json"
     if path.is_file():
         d = json.loads(path.read_text())
-        return ModelConfig.from_dict(d["model"]), SilhouetteEncoderConfig(**d["video"])
-    cfg = preset(preset_name)
+        cfg = ModelConfig.from_dict(d["model"])
+        if preset_name is not None and preset_name != cfg.name:
+            raise ValueError(f"{run} was started with preset {cfg.name!r}, not {preset_name!r}: use another --run")
+        return cfg, SilhouetteEncoderConfig(**d["video"])
+    cfg = preset(preset_name or "small")
     enc = silhouette_encoder_config(cfg)
     run.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({"model": cfg.to_dict(), "video": json.loads(enc.to_json())}, indent=1))
@@ -58,22 +65,24 @@ def load_vae(run: Path, cfg: ModelConfig) -> RDMeshVAE:
     raise FileNotFoundError(f"{run} has no VAE checkpoint: run `rdmesh train vae` first")
 
 
-def stage_vae(run: Path, data: str, tc: VAETrainConfig, n_train=None, n_val=None, progress=True) -> RDMeshVAE:
-    cfg, enc = run_config(run)
+def stage_vae(run: Path, data: str, tc: VAETrainConfig, n_train=None, n_val=None, progress=True,
+              preset_name: str | None = None) -> RDMeshVAE:
+    cfg, enc = run_config(run, preset_name)
     train, val = load_splits(run, data, cfg, enc, n_train, n_val, progress)
     return train_vae(cfg, train, val, run, tc, progress)
 
 
 def stage_latents(run: Path, data: str, n_train=None, n_val=None, progress=True,
-                  stats_from: Path | None = None) -> Path:
+                  stats_from: Path | None = None, device: str = "cpu") -> Path:
     """Extract latents of both splits with the best VAE and write ``latents.pt`` with their statistics.
 
     ``stats_from``: take the statistics from this bundle instead of the training latents, so a DiT
     warm-started from the bundle keeps the latent scaling it was trained with when the data mix changes.
+    ``device``: where the VAE encodes (the latents are stored on the CPU either way).
     """
     cfg, enc = run_config(run)
     train, val = load_splits(run, data, cfg, enc, n_train, n_val, progress)
-    vae = load_vae(run, cfg)
+    vae = load_vae(run, cfg).to(resolve_device(device))
     t0 = time.perf_counter()
     lat_train = extract_latents(vae, cfg, train)
     lat_val = extract_latents(vae, cfg, val)

@@ -111,14 +111,23 @@ def _unpack(d: dict) -> list[PreparedClip]:
     ]
 
 
+def _prepare_range(spec: str, split: str, cfg: ModelConfig, pool: int, start: int, stop: int) -> list[PreparedClip]:
+    """Clips ``start`` … ``stop − 1`` of a split, prepared (one worker's share of :func:`prepared_split`)."""
+    torch.set_num_threads(1)
+    return [prepare_clip(c, cfg, pool) for c in iter_clips(spec, split, stop, cfg.T, cfg.image_size, start=start)]
+
+
 def prepared_split(
     spec: str, split: str, cfg: ModelConfig, pool: int, cache_dir: str | Path | None = None,
-    limit: int | None = None, progress: bool = True,
+    limit: int | None = None, progress: bool = True, jobs: int = 1,
 ) -> list[PreparedClip]:
     """Prepared clips of a split, cached as ``<cache_dir>/prepared_<split>.pt``.
 
     A cache holding fewer clips than ``limit`` is extended with the split's next clips (the clips of a
-    split are a fixed sequence), so a later stage may ask for more data than an earlier one.
+    split are a fixed sequence), so a later stage may ask for more data than an earlier one. ``jobs`` > 1
+    (with a ``limit``) prepares contiguous ranges in that many processes, the same clips in the same order:
+    the preparation is single-threaded NumPy, ~40 clips/s per core, which is a minute of a 10-minute GPU run
+    for 3,000 clips on one core.
     """
     cache = None if cache_dir is None else Path(cache_dir) / f"prepared_{split}.pt"
     items: list[PreparedClip] = []
@@ -126,9 +135,20 @@ def prepared_split(
         items = _unpack(torch.load(str(cache), weights_only=True))
         if limit is None or len(items) >= limit:
             return items if limit is None else items[:limit]
-    clips = iter_clips(spec, split, limit, cfg.T, cfg.image_size, start=len(items))
-    items += [prepare_clip(c, cfg, pool) for c in tqdm(clips, desc=f"prepare {split}", disable=not progress,
-                                                       initial=len(items), total=limit)]
+    if jobs > 1 and limit is not None and limit - len(items) > jobs:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        edges = np.linspace(len(items), limit, jobs + 1).round().astype(int)
+        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as ex:
+            futures = [ex.submit(_prepare_range, spec, split, cfg, pool, int(a), int(b))
+                       for a, b in zip(edges[:-1], edges[1:], strict=True)]
+            for f in tqdm(futures, desc=f"prepare {split} ({jobs} jobs)", disable=not progress):
+                items += f.result()
+    else:
+        clips = iter_clips(spec, split, limit, cfg.T, cfg.image_size, start=len(items))
+        items += [prepare_clip(c, cfg, pool) for c in tqdm(clips, desc=f"prepare {split}", disable=not progress,
+                                                           initial=len(items), total=limit)]
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
         tmp = cache.with_suffix(".tmp")

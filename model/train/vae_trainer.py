@@ -7,7 +7,6 @@ and ``vae_log.jsonl``. Re-running with the same directory continues where it sto
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import time
 from collections.abc import Sequence
@@ -20,8 +19,9 @@ from tqdm import tqdm
 from model.config import ModelConfig
 from model.train.checkpoint import JSONLLogger, last_val_step, load_checkpoint, save_checkpoint
 from model.train.data import Batch, PreparedClip, collate
+from model.train.device import autocast, batch_to, device_name, resolve_device
 from model.train.metrics import eucd
-from model.train.schedule import warmup_cosine
+from model.train.schedule import StepFitter, warmup_cosine
 from model.vae import RDMeshVAE, vae_loss
 
 
@@ -49,17 +49,18 @@ class VAETrainConfig:
     max_minutes: float | None = None  # stop (and checkpoint) after this much wall time in this call
     stop_at_step: int | None = None  # stop (and checkpoint) at this step (an interruption, for tests)
     init_from: str | None = None  # a bundle whose VAE starts a new run (warm start; fresh optimiser)
-
-
-def autocast(enabled: bool):
-    """bf16 autocast on the CPU, or nothing."""
-    return torch.autocast("cpu", dtype=torch.bfloat16) if enabled else contextlib.nullcontext()
+    device: str = "cpu"  # "cpu", "cuda[:i]" or "auto" (model.train.device.resolve_device)
+    # > 0 (with max_minutes): fit ``steps`` to the time budget from this many timed steps
+    # (model.train.schedule.StepFitter); the fitted count is logged and kept on resume
+    fit_probe: int = 0
 
 
 def vae_step_loss(vae: RDMeshVAE, cfg: ModelConfig, batch: Batch, tc: VAETrainConfig) -> dict[str, torch.Tensor]:
-    """Forward one batch (posterior sampled) and return :func:`model.vae.vae_loss`'s dict."""
+    """Forward one batch (posterior sampled) and return :func:`model.vae.vae_loss`'s dict.
+
+    The batch must be on the VAE's device (:func:`model.train.device.batch_to`)."""
     k = cfg.num_tokens(int(batch.valid_mask.sum(-1).max()))
-    with autocast(tc.bf16):
+    with autocast(tc.bf16, batch.pc.device):
         out = vae(batch.pc, batch.valid_mask, batch.graph, k, sample_posterior=tc.sample_posterior)
     out = {key: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for key, v in out.items()}
     return vae_loss(
@@ -69,12 +70,15 @@ def vae_step_loss(vae: RDMeshVAE, cfg: ModelConfig, batch: Batch, tc: VAETrainCo
 
 @torch.no_grad()
 def reconstruct(vae: RDMeshVAE, cfg: ModelConfig, batch: Batch, bf16: bool = False) -> torch.Tensor:
-    """Deterministic reconstruction (posterior means): (B, T, N, 3) in the normalised space."""
+    """Deterministic reconstruction (posterior means): (B, T, N, 3) in the normalised space, computed on
+    the VAE's device and returned on the batch's."""
     k = cfg.num_tokens(int(batch.valid_mask.sum(-1).max()))
-    with autocast(bf16):
+    home = batch.pc.device
+    batch = batch_to(batch, next(vae.parameters()).device)
+    with autocast(bf16, batch.pc.device):
         enc = vae.encode(batch.pc, batch.valid_mask, batch.graph, k, sample_posterior=False)
         dec = vae.decode(enc.latent, batch.cond, enc.e0)
-    return dec.recon.float()
+    return dec.recon.float().to(home)
 
 
 @torch.no_grad()
@@ -106,10 +110,12 @@ def train_vae(
     run = Path(run_dir)
     last, best = run / "vae_last.pt", run / "vae_best.pt"
     log = JSONLLogger(run / "vae_log.jsonl")
-    vae = RDMeshVAE(cfg.vae)
+    device = resolve_device(tc.device)
+    vae = RDMeshVAE(cfg.vae).to(device)
     opt = torch.optim.AdamW(vae.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     gen = torch.Generator().manual_seed(tc.seed)
     step, best_score, elapsed = 0, float("inf"), 0.0
+    fitted_total = None
     if last.is_file():
         st = load_checkpoint(last)
         vae.load_state_dict(st["model"])
@@ -117,13 +123,15 @@ def train_vae(
         gen.set_state(st["generator"])
         torch.set_rng_state(st["torch_rng"])
         step, best_score, elapsed = st["step"], st["best_score"], st["elapsed_s"]
+        fitted_total = st.get("total_steps")
         log.log("resume", step=step)
     else:
         if tc.init_from:
             from model.train.bundle import load_bundle
 
             vae.load_state_dict(load_bundle(tc.init_from).vae.state_dict())
-        log.log("start", config=cfg.to_dict(), train=dataclasses.asdict(tc), n_train=len(train), n_val=len(val))
+        log.log("start", config=cfg.to_dict(), train=dataclasses.asdict(tc), n_train=len(train), n_val=len(val),
+                device=device_name(device))
         if tc.init_from and val:
             # the warm start is a candidate too: a run that never beats it keeps it as its best
             v = validate_vae(vae, cfg, val, bf16=tc.bf16)
@@ -141,24 +149,28 @@ def train_vae(
             "best_score": best_score,
             "elapsed_s": elapsed,
             "config": cfg.to_json(),
+            "total_steps": fitter.total if fitter.fitted else None,
         }
 
+    fitter = StepFitter(tc.steps, tc.max_minutes, tc.fit_probe)
+    if fitted_total is not None:
+        fitter.total, fitter.fitted = int(fitted_total), True
     t_call = time.perf_counter()
     t_mark = t_call
-    bar = tqdm(total=tc.steps, initial=step, desc="vae", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=fitter.total, initial=step, desc="vae", disable=not progress, dynamic_ncols=True)
     vae.train()
     try:
-        while step < tc.steps:
+        while step < fitter.total:
             if tc.max_minutes is not None and time.perf_counter() - t_call > 60 * tc.max_minutes:
                 log.log("time_limit", step=step)
                 break
             if tc.stop_at_step is not None and step >= tc.stop_at_step:
                 break
-            lr = warmup_cosine(step, tc.steps, tc.warmup, tc.lr, tc.min_lr_ratio)
+            lr = warmup_cosine(step, fitter.total, tc.warmup, tc.lr, tc.min_lr_ratio)
             for g in opt.param_groups:
                 g["lr"] = lr
             idx = torch.randint(len(train), (tc.batch_size,), generator=gen).tolist()
-            batch = collate([train[i] for i in idx])
+            batch = batch_to(collate([train[i] for i in idx]), device)
             losses = vae_step_loss(vae, cfg, batch, tc)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
@@ -168,11 +180,14 @@ def train_vae(
             now = time.perf_counter()
             elapsed += now - t_mark
             t_mark = now
+            if (fit := fitter.update(step, elapsed)) is not None:
+                log.log("fit_steps", step=step, total_steps=fit, budget_minutes=tc.max_minutes)
+                bar.total = fit
             rec = {k: round(float(v.detach()), 6) for k, v in losses.items()}
             log.log("train", step=step, lr=lr, grad_norm=float(gnorm), elapsed_s=round(elapsed, 1), **rec)
             bar.update(1)
             bar.set_postfix(loss=f"{rec['loss']:.4f}", rec=f"{rec['loss_rec_global']:.4f}")
-            if step % tc.val_every == 0 or step == tc.steps:
+            if step % tc.val_every == 0 or step == fitter.total:
                 v = validate_vae(vae, cfg, val, bf16=tc.bf16)
                 log.log("val", step=step, elapsed_s=round(elapsed, 1), **v)
                 if v["eucd"] < best_score:
@@ -182,7 +197,7 @@ def train_vae(
                 t_mark = time.perf_counter()  # validation time is not training time
             if step % tc.ckpt_every == 0:
                 save_checkpoint(last, state())
-        if step > 0 and step % tc.val_every != 0 and step != tc.steps and last_val_step(log) != step:
+        if step > 0 and step % tc.val_every != 0 and step != fitter.total and last_val_step(log) != step:
             v = validate_vae(vae, cfg, val, bf16=tc.bf16)  # the state this call stops at is validated too
             log.log("val", step=step, elapsed_s=round(elapsed, 1), **v)
             if v["eucd"] < best_score:
