@@ -214,13 +214,20 @@ def sparse_neighbour_attention(
     """
     b, n, c = q.shape
     q, k, v = q.float(), k.float(), v.float()
+    if not background:
+        # The batch as one block-diagonal pattern: mesh i's rows and keys offset by i·N. Each row still
+        # attends over its own list only, with the same per-row sums in the same order (bit-identical
+        # reconstructions of 4 held-out clips, measured), in one set of sparse kernels instead of one per
+        # mesh: no faster on the CPU (a VAE training step 0.58 s either way), B times fewer kernel launches
+        # on a GPU, where a batch of 32 small meshes is launch-bound (not yet timed there).
+        offsets = (torch.arange(b, device=index.device) * n).view(b, 1, 1)
+        flat = torch.where(index >= 0, index + offsets, index).reshape(b * n, -1)
+        o, _ = _listed_attention(q.reshape(b * n, c), k.reshape(b * n, c), v.reshape(b * n, c), flat,
+                                 torch.log(weight.float() + HOP_BIAS_EPS).reshape(b * n, -1))
+        return o.reshape(b, n, c)
     out = []
     for i in range(b):
         w = weight[i].float()
-        if not background:
-            o, _ = _listed_attention(q[i], k[i], v[i], index[i], torch.log(w + HOP_BIAS_EPS))
-            out.append(o)
-            continue
         # listed keys carry e^s·w; the 1e-9·e^s share of every key comes from the full part below
         log_w = torch.where(w > 0, torch.log(w.clamp_min(1e-30)), float("-inf"))
         o_list, lse_list = _listed_attention(q[i], k[i], v[i], index[i], log_w)
