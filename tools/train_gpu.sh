@@ -2,7 +2,7 @@
 # Train a preset from scratch on one CUDA GPU in one device call (issue 5: <= 10 min of GPU time), then
 # bundle it and evaluate it beside the bundled small model on the same held-out clips (`make train-gpu`).
 #
-#   tools/train_gpu.sh                              # on the GPU machine: PRESET=base, about 9 min in all
+#   tools/train_gpu.sh                              # on the GPU machine: PRESET=base, about 8-9 min in all
 #   PRESET=small tools/train_gpu.sh                 # the CPU default's architecture, trained on the GPU
 #   DEVICE=cpu N_TRAIN=8 ... tools/train_gpu.sh     # a toy run on the CPU (tests/model/test_train_gpu_script.py)
 #
@@ -45,11 +45,11 @@ N_TEST=${N_TEST:-200}
 VAE_STEPS=${VAE_STEPS:-100000}  # an upper bound: the fitted count is what the minutes allow
 VAE_BATCH=${VAE_BATCH:-32}
 VAE_LR=${VAE_LR:-1e-3}
-VAE_MIN=${VAE_MIN:-2.5}
+VAE_MIN=${VAE_MIN:-2}
 DIT_STEPS=${DIT_STEPS:-100000}
 DIT_BATCH=${DIT_BATCH:-64}
 DIT_LR=${DIT_LR:-5e-4}
-DIT_MIN=${DIT_MIN:-3.5}
+DIT_MIN=${DIT_MIN:-3}
 FIT_PROBE=${FIT_PROBE:-20}      # timed steps before the step count is fitted; 0: keep the step counts
 VAL_EVERY=${VAL_EVERY:-500}
 TIME_POWER=${TIME_POWER:-2}     # as make train (session 5)
@@ -72,6 +72,14 @@ stamp "start: preset $PRESET, device $DEVICE, $N_TRAIN/$N_VAL/$N_TEST clips, VAE
 "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available(),
     torch.cuda.get_device_name() if torch.cuda.is_available() else '')" | tee -a "$SUMMARY"
 
+if [ "${DEVICE%%:*}" = cuda ] && [ "${GPU_TESTS:-1}" = 1 ]; then  # fail fast: a CUDA training step as on the CPU
+    if ! "$PY" -m pytest -q -p no:cacheprovider -m gpu tests/model/test_train_device.py >"$RUN/gpu_tests.txt" 2>&1; then
+        tail -40 "$RUN/gpu_tests.txt" | tee -a "$SUMMARY"
+        stamp "the CUDA tests failed: stopping"
+        exit 1
+    fi
+    tail -2 "$RUN/gpu_tests.txt" | tee -a "$SUMMARY"
+fi
 "${RD[@]}" data generate --count "$N_TRAIN" --out "$DATA/train" --seed 1 --jobs "$JOBS" --real-share "$REAL_SHARE"
 "${RD[@]}" data generate --count "$N_VAL" --out "$DATA/val" --seed 2 --jobs "$JOBS" --real-share "$REAL_SHARE"
 "${RD[@]}" data generate --count "$N_TEST" --out "$DATA/test" --seed 3 --jobs "$JOBS" --real-share "$REAL_SHARE"
