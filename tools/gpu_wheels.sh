@@ -9,7 +9,7 @@ PY=${PY:-.venv/bin/python}
 PYVER=${PYVER:-3.12}
 mkdir -p .whl
 pkgs=()
-for name in pydantic pydantic_core annotated-types typing-inspection; do
+for name in pydantic pydantic_core annotated-types typing-inspection typing_extensions; do
     pkgs+=("$name==$("$PY" -c "import importlib.metadata as m, sys; print(m.version(sys.argv[1]))" "$name")")
 done
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version "$PYVER" --implementation cp \
