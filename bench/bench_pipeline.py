@@ -5,7 +5,10 @@ and a ~100k-vertex mesh through the proxy (≤ 20 s, ≤ 3 GB peak RSS, measured
 Uses the bundled weights when present, else an untrained model of the same architecture (the
 timings do not depend on the weights' values; the script says which it used).
 
-    python bench/bench_pipeline.py [--runs 3] [--skip-large]
+    python bench/bench_pipeline.py [--runs 3] [--skip-large] [--weights FILE]
+
+``--weights`` times another bundle (for example a ``base`` one from tools/train_gpu.sh) instead of the
+bundled small model; its preset travels in the file.
 """
 
 from __future__ import annotations
@@ -64,23 +67,26 @@ def make_inputs(tmp: Path, target_vertices: int) -> tuple[Path, Path]:
     return mesh_path, video_path
 
 
-def make_runner():
+def make_runner(weights: str | None = None):
     from worker.pipeline import BUNDLED_WEIGHTS
     from worker.runner import ModelRunner
 
+    if weights:
+        runner = ModelRunner.from_bundle(weights)
+        return runner, f"weights {Path(weights).name} (preset {runner.cfg.name})"
     if BUNDLED_WEIGHTS.is_file():
         return ModelRunner.from_bundle(BUNDLED_WEIGHTS), "bundled weights"
     return ModelRunner.untrained("small"), "UNTRAINED weights"
 
 
-def run_case(mesh: Path, video: Path, runs: int) -> dict:
+def run_case(mesh: Path, video: Path, runs: int, weights: str | None = None) -> dict:
     import torch
 
     from worker.params import AnimateParams
     from worker.pipeline import OutputPaths, animate
 
     torch.set_num_threads(2)
-    runner, which = make_runner()
+    runner, which = make_runner(weights)
     out = OutputPaths.in_dir(mesh.parent / f"out_{mesh.stem}")
     totals, splits = [], []
     for i in range(runs + 1):  # the first run warms caches (numba, allocator) and is not counted
@@ -108,11 +114,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--skip-large", action="store_true")
+    ap.add_argument("--weights", help="a bundle to time instead of the bundled small model")
     ap.add_argument("--case", help=argparse.SUPPRESS)  # child-process mode: "mesh,video"
     args = ap.parse_args()
     if args.case:
         mesh, video = args.case.split(",")
-        print(json.dumps(run_case(Path(mesh), Path(video), args.runs)))
+        print(json.dumps(run_case(Path(mesh), Path(video), args.runs, args.weights)))
         return
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
@@ -123,7 +130,8 @@ def main() -> None:
             mesh, video = make_inputs(tmp, nv)
             # each case in a fresh process, so peak RSS is that case's own
             proc = subprocess.run(
-                [sys.executable, __file__, "--runs", str(args.runs), "--case", f"{mesh},{video}"],
+                [sys.executable, __file__, "--runs", str(args.runs), "--case", f"{mesh},{video}"]
+                + (["--weights", args.weights] if args.weights else []),
                 capture_output=True,
                 text=True,
                 check=True,

@@ -4,6 +4,8 @@
 #
 #   tools/train_gpu.sh                              # on the GPU machine: PRESET=base, about 8-9 min in all
 #   PRESET=small tools/train_gpu.sh                 # the CPU default's architecture, trained on the GPU
+#   INIT_FROM=model/weights/small.safetensors PRESET=small tools/train_gpu.sh
+#                                                   # the bundle's DiT trained on (its VAE and statistics kept)
 #   DEVICE=cpu N_TRAIN=8 ... tools/train_gpu.sh     # a toy run on the CPU (tests/model/test_train_gpu_script.py)
 #
 # The same entry point as `make train` (`rdmesh train …`, here with --preset, --device and --fit-probe): the
@@ -45,16 +47,19 @@ N_TEST=${N_TEST:-200}
 VAE_STEPS=${VAE_STEPS:-100000}  # an upper bound: the fitted count is what the minutes allow
 VAE_BATCH=${VAE_BATCH:-32}
 VAE_LR=${VAE_LR:-1e-3}
+# INIT_FROM: a bundle of PRESET to continue from. Its VAE and latent statistics are kept (as make train's stage 3)
+# and the DiT + encoder are warm-started from it with the VAE's minutes added to theirs.
+INIT_FROM=${INIT_FROM:-}
 VAE_MIN=${VAE_MIN:-2}
 DIT_STEPS=${DIT_STEPS:-100000}
 DIT_BATCH=${DIT_BATCH:-64}
 DIT_LR=${DIT_LR:-5e-4}
-DIT_MIN=${DIT_MIN:-3}
+if [ -n "$INIT_FROM" ]; then DIT_MIN=${DIT_MIN:-5}; else DIT_MIN=${DIT_MIN:-3}; fi
 FIT_PROBE=${FIT_PROBE:-20}      # timed steps before the step count is fitted; 0: keep the step counts
 VAL_EVERY=${VAL_EVERY:-500}
 TIME_POWER=${TIME_POWER:-2}     # as make train (session 5)
 REAL_SHARE=${REAL_SHARE:-0.25}  # as make train; the device machine has no real assets, so procedural clips only there
-BASELINE=${BASELINE:-model/weights/small.safetensors}  # scored on the same clips; empty: none
+BASELINE=${BASELINE-model/weights/small.safetensors}  # scored on the same clips; empty: none
 RESULTS=${RESULTS:-${OUT:-out/gpu}}
 BUNDLE=$RUN/$PRESET.safetensors
 BF16=()
@@ -63,12 +68,20 @@ if ! err=$("$PY" -c "from model.train.device import resolve_device; resolve_devi
     echo "DEVICE=$DEVICE: ${err##*$'\n'}" >&2  # the last line: the reason
     exit 2
 fi
+if [ -n "$INIT_FROM" ]; then
+    got=$("$PY" -c "import sys; from model.train.bundle import load_bundle; print(load_bundle(sys.argv[1]).config.name)" \
+        "$INIT_FROM")
+    if [ "$got" != "$PRESET" ]; then
+        echo "INIT_FROM=$INIT_FROM is a $got bundle, PRESET is $PRESET: set PRESET=$got" >&2
+        exit 2
+    fi
+fi
 mkdir -p "$RESULTS" "$RUN"
 SUMMARY=$RESULTS/summary.txt
 T0=$(date +%s)
 stamp() { echo "$(($(date +%s) - T0)) s  $*" | tee -a "$SUMMARY"; }
 : >"$SUMMARY"
-stamp "start: preset $PRESET, device $DEVICE, $N_TRAIN/$N_VAL/$N_TEST clips, VAE ${VAE_MIN} min, DiT ${DIT_MIN} min"
+stamp "start: preset $PRESET, device $DEVICE, $N_TRAIN/$N_VAL/$N_TEST clips, VAE ${VAE_MIN} min, DiT ${DIT_MIN} min${INIT_FROM:+, from $INIT_FROM}"
 "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available(),
     torch.cuda.get_device_name() if torch.cuda.is_available() else '')" | tee -a "$SUMMARY"
 
@@ -90,17 +103,25 @@ for split in train val test; do
         --preset "$PRESET" --threads "$THREADS"
 done
 stamp "data prepared"
-"${RD[@]}" train vae --data "$DATA" --run "$RUN" --preset "$PRESET" --device "$DEVICE" --steps "$VAE_STEPS" \
-    --batch "$VAE_BATCH" --lr "$VAE_LR" --warmup 200 --val-every "$VAL_EVERY" --minutes "$VAE_MIN" \
-    --fit-probe "$FIT_PROBE" --no-sample-posterior --train-clips "$N_TRAIN" --val-clips "$N_VAL" --threads "$THREADS"
-stamp "VAE trained"
+INIT=() STATS=()
+if [ -n "$INIT_FROM" ]; then
+    "${RD[@]}" train vae --data "$DATA" --run "$RUN" --preset "$PRESET" --device "$DEVICE" --steps 0 \
+        --init-from "$INIT_FROM" --no-sample-posterior --train-clips "$N_TRAIN" --val-clips "$N_VAL" --threads "$THREADS"
+    INIT=(--init-from "$INIT_FROM") STATS=(--stats-from "$INIT_FROM")
+    stamp "VAE of $INIT_FROM kept"
+else
+    "${RD[@]}" train vae --data "$DATA" --run "$RUN" --preset "$PRESET" --device "$DEVICE" --steps "$VAE_STEPS" \
+        --batch "$VAE_BATCH" --lr "$VAE_LR" --warmup 200 --val-every "$VAL_EVERY" --minutes "$VAE_MIN" \
+        --fit-probe "$FIT_PROBE" --no-sample-posterior --train-clips "$N_TRAIN" --val-clips "$N_VAL" --threads "$THREADS"
+    stamp "VAE trained"
+fi
 "${RD[@]}" train latents --data "$DATA" --run "$RUN" --device "$DEVICE" --train-clips "$N_TRAIN" \
-    --val-clips "$N_VAL" --threads "$THREADS"
+    --val-clips "$N_VAL" "${STATS[@]}" --threads "$THREADS"
 stamp "latents extracted"
 "${RD[@]}" train dit --data "$DATA" --run "$RUN" --device "$DEVICE" --steps "$DIT_STEPS" --batch "$DIT_BATCH" \
     --lr "$DIT_LR" --warmup 200 --val-every "$VAL_EVERY" --val-gen-clips 16 --minutes "$DIT_MIN" \
     --fit-probe "$FIT_PROBE" --time-power "$TIME_POWER" --train-clips "$N_TRAIN" --val-clips "$N_VAL" \
-    "${BF16[@]}" --threads "$THREADS"
+    "${BF16[@]}" "${INIT[@]}" --threads "$THREADS"
 stamp "DiT trained"
 "${RD[@]}" train bundle --run "$RUN" -o "$BUNDLE" --dit last
 "${RD[@]}" train eval --data "$DATA" --split test --clips "$N_TEST" --weights "$BUNDLE" --cache "$RUN" \
@@ -120,8 +141,9 @@ for name in ("vae_log.jsonl", "dit_log.jsonl"):
     train = [r for r in recs if r["kind"] == "train"]
     val = [r for r in recs if r["kind"] == "val"]
     start = next(r for r in recs if r["kind"] == "start")
-    print(f"{name}: device {start.get('device')}, {train[-1]['step']} steps in {train[-1]['elapsed_s']} s"
-          f" (fitted: {fit[-1]['total_steps'] if fit else 'no'}); last val {json.dumps(val[-1]) if val else '-'}")
+    done = f"{train[-1]['step']} steps in {train[-1]['elapsed_s']} s" if train else "0 steps (warm start kept)"
+    print(f"{name}: device {start.get('device')}, {done} (fitted: {fit[-1]['total_steps'] if fit else 'no'});"
+          f" last val {json.dumps(val[-1]) if val else '-'}")
 keys = ("vae_recon_eucd", "gen_eucd", "static_eucd", "gen_over_static", "gen_first_frame_eucd",
         "static_first_frame_eucd", "gen_jump_alignment", "clips", "seconds")
 for name in (f"eval_{preset}.json", "eval_baseline.json"):

@@ -64,3 +64,31 @@ def test_gpu_script_refuses_cuda_where_there_is_none(tmp_path: Path) -> None:
                          text=True, timeout=600, stdin=subprocess.DEVNULL)
     assert res.returncode == 2 and "no CUDA device" in res.stderr
     assert not (tmp_path / "d").exists() and not (tmp_path / "run").exists()  # refused before any work
+
+
+def test_gpu_script_continues_the_bundled_model(tmp_path: Path) -> None:
+    """``INIT_FROM``: the bundle's VAE and statistics kept, its DiT trained on (a GPU continuation of small)."""
+    import torch
+
+    from worker.pipeline import BUNDLED_WEIGHTS
+
+    res_dir = tmp_path / "res"
+    env = dict(os.environ, PY=sys.executable, DEVICE="cpu", PRESET="small", INIT_FROM=str(BUNDLED_WEIGHTS),
+               RUN=str(tmp_path / "run"), DATA=str(tmp_path / "data"), RESULTS=str(res_dir), N_TRAIN="4",
+               N_VAL="2", N_TEST="2", DIT_STEPS="2", DIT_BATCH="2", DIT_LR="0.05", FIT_PROBE="0", VAL_EVERY="2",
+               JOBS="1", THREADS="2", REAL_SHARE="0", BASELINE="")
+    res = subprocess.run(["bash", str(ROOT / "tools/train_gpu.sh")], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=900, stdin=subprocess.DEVNULL)
+    assert res.returncode == 0, res.stderr[-4000:]
+    before, after = load_bundle(BUNDLED_WEIGHTS), load_bundle(tmp_path / "run/small.safetensors")
+    for name, t in before.vae.state_dict().items():
+        assert torch.equal(t, after.vae.state_dict()[name]), name
+    assert before.stats.to_dict() == after.stats.to_dict()
+    assert any(not torch.equal(t, after.dit.state_dict()[n]) for n, t in before.dit.state_dict().items())
+    summary = (res_dir / "summary.txt").read_text()
+    assert "0 steps (warm start kept)" in summary and "from " in summary.splitlines()[0]
+    assert not (res_dir / "eval_baseline.json").exists()  # BASELINE="": none
+
+    bad = subprocess.run(["bash", str(ROOT / "tools/train_gpu.sh")], cwd=ROOT, capture_output=True, text=True,
+                         env=dict(env, PRESET="base", RUN=str(tmp_path / "bad")), timeout=300, stdin=subprocess.DEVNULL)
+    assert bad.returncode == 2 and "is a small bundle" in bad.stderr and not (tmp_path / "bad").exists()
