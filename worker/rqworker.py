@@ -40,6 +40,7 @@ from rq.utils import now
 from rq.worker.base import WorkerStatus
 
 from worker.jobs import SERIALIZER, WorkerSettings, configure_worker, reap_abandoned, redis_unreachable
+from worker.memory import release_free_heap
 
 log = logging.getLogger("rdmesh.worker")
 
@@ -97,6 +98,7 @@ class AnimationWorker(SimpleWorker):
             self.executed_jobs += 1
             with self._current_lock:
                 self._current = None
+            release_free_heap()  # the job's freed temporaries back to the OS (worker/memory.py)
         with contextlib.suppress(Exception):
             self.set_state(WorkerStatus.IDLE)
 
@@ -235,6 +237,7 @@ def load_model(settings: WorkerSettings) -> Any:
                 mesh, video, params, pipeline.OutputPaths.in_dir(Path(tmp) / "out"), runner=runner
             )
         log.info("warm-up job done in %.2f s", time.perf_counter() - t0)
+    release_free_heap()
     return runner
 
 

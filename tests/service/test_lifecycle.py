@@ -69,6 +69,14 @@ def _wait_running(api: Api, job_id: str, stage: str, timeout_s: float = 120) -> 
     return wait_until(reached, timeout_s, f"{job_id} running at {stage}")
 
 
+def _ensure_worker(stack: Stack) -> None:
+    """A listening worker for a test that needs one but starts none of its own: the happy path's when it is
+    still running, else a new one (a test selected alone, for example by ``-m slow``, runs without the
+    happy path before it)."""
+    if not any(p.name.startswith("worker") and p.alive() for p in stack.procs):
+        stack.wait_worker_ready(stack.start_worker())
+
+
 # ---------------------------------------------------------------------- happy path
 def test_happy_path_bundled_example(api: Api, stack: Stack, gltf_validator) -> None:
     w = stack.start_worker(warmup=True)
@@ -107,6 +115,7 @@ def test_many_concurrent_jobs_all_finish(
     api: Api, stack: Stack, tiny_inputs: tuple[Path, Path], n: int
 ) -> None:
     """Submitted at once, every job reaches a terminal state; none lost, none duplicated."""
+    _ensure_worker(stack)
     mesh, video = tiny_inputs
     files = {"mesh": ("m.glb", mesh.read_bytes()), "video": ("v.mp4", video.read_bytes())}
     import httpx
@@ -230,6 +239,7 @@ def test_kill9_worker_mid_job_is_retried_on_another_and_succeeds(
 def test_kill9_without_retries_ends_failed_worker_lost(
     strict_api: Api, stack: Stack, tiny_inputs: tuple[Path, Path]
 ) -> None:
+    _ensure_worker(stack)
     jid = strict_api.submit(*tiny_inputs, params=TINY).json()["id"]
     _wait_running(strict_api, jid, "decode_video")
     stack.runner_of(jid).kill9()
