@@ -326,9 +326,10 @@ def test_soak_200_jobs_on_a_recycled_worker(
     after each recycle (a generation's first job) and after its 49th job (the last one it surely is
     still alive for), memory is at most 10 % above the first generation's; within a generation, job
     49 is at most 10 % above job 1. A generation BELOW the first is not a failure: the first one
-    typically holds numba's JIT (about 60 MiB anonymous when its cache is cold, measured) and fresh
-    processes differ by up to ~15 % anyway (measured: 381, 351, 306, 307 MiB after job 1 of four
-    generations, each flat over its 50 jobs).
+    may hold numba's JIT (about 60 MiB anonymous when its cache is cold, measured). Without the
+    worker's ``malloc_trim`` after each job (worker/memory.py) fresh processes differed by up to 16 %
+    from freed heap pages glibc kept (measured: 297, 344, 343, 305 MiB after job 1 of four generations,
+    each flat over its 50 jobs); with it, 259 MiB in all four.
     """
     n_gen = SOAK_JOBS // MAX_JOBS
     sup = Supervisor(stack, MAX_JOBS, n_gen)
