@@ -232,17 +232,22 @@ def eval_cmd(
     cache: Annotated[Path | None, typer.Option(help="cache directory for prepared clips")] = None,
     out: Annotated[Path | None, typer.Option("-o", "--out", help="also write the figures as JSON")] = None,
     device: DeviceOpt = "auto",
+    video: Annotated[str, typer.Option(help="video condition: own (the acceptance figures), other (the next "
+                                            "clip's silhouettes) or blank: an ablation")] = "own",
 ) -> None:
     """The acceptance figures (EucD) of a bundle on held-out clips."""
     _threads(threads)
     device = _device(device)
     from model.train.bundle import load_bundle
-    from model.train.evaluate import evaluate_bundle
+    from model.train.evaluate import VIDEO_CONDITIONS, evaluate_bundle, with_video_condition
     from model.train.sources import prepared_split
     from model.weights import BUNDLED_SMALL
 
+    if video not in VIDEO_CONDITIONS:
+        raise typer.BadParameter(f"one of {', '.join(VIDEO_CONDITIONS)}", param_hint="--video")
     bundle = load_bundle(weights or BUNDLED_SMALL)
     items = prepared_split(data, split, bundle.config, bundle.video_config.pool, cache, clips)
+    items = with_video_condition(items, video)
     res = evaluate_bundle(bundle, items, batch_size=batch, steps=steps, guidance_scale=guidance, seed=seed,
                           noise_scale=noise_scale, device=device)
     res.update(
@@ -254,6 +259,7 @@ def eval_cmd(
             "guidance": bundle.config.sampler.guidance_scale if guidance is None else guidance,
             "noise_scale": bundle.config.sampler.noise_scale if noise_scale is None else noise_scale,
             "device": device,
+            "video_condition": video,
         }
     )
     text = json.dumps(res, indent=1)

@@ -11,10 +11,15 @@
   procedural ones (from the clip names of the data engine, :func:`clip_source`), when the split has both. The
   two differ in kind: the procedural motions are larger, and a model can beat the static mesh on them while not
   on real motions (model/weights/README.md, session 14).
+
+``video_condition`` (an ablation, :func:`with_video_condition`): ``own`` (the clip's silhouettes, the
+acceptance figures), ``other`` (the next clip's silhouettes: a video of a different motion) or ``blank``
+(empty silhouettes). What the generation loses without its own video is what it reads from the video.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 
@@ -40,6 +45,23 @@ def clip_source(name: str) -> str | None:
         return None
     family = name.split(":", 1)[1].split("/", 1)[0]
     return None if not family else "real" if family == "real" else "procedural"
+
+
+VIDEO_CONDITIONS = ("own", "other", "blank")
+
+
+def with_video_condition(clips: Sequence[PreparedClip], mode: str) -> list[PreparedClip]:
+    """The clips with their own silhouettes (``own``), clip i with clip i+1's (``other``, cyclic) or with
+    empty ones (``blank``); meshes and ground truth unchanged."""
+    if mode not in VIDEO_CONDITIONS:
+        raise ValueError(f"video condition must be one of {VIDEO_CONDITIONS}, not {mode!r}")
+    if mode == "own":
+        return list(clips)
+    if mode == "blank":
+        return [dataclasses.replace(c, pooled=torch.zeros_like(c.pooled)) for c in clips]
+    if len(clips) < 2:
+        raise ValueError("video condition 'other' needs at least 2 clips")
+    return [dataclasses.replace(c, pooled=clips[(i + 1) % len(clips)].pooled) for i, c in enumerate(clips)]
 
 
 @torch.no_grad()

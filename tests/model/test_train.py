@@ -387,7 +387,28 @@ def test_eval_cli_on_toy_clips(trained, tmp_path):
                                    "--threads", "1", "-o", str(out)])
     assert res.exit_code == 0, res.output
     figures = json.loads(out.read_text())
-    assert figures["clips"] == 2 and figures["static_eucd"] > 0
+    assert figures["clips"] == 2 and figures["static_eucd"] > 0 and figures["video_condition"] == "own"
+    res = CliRunner().invoke(app, ["train", "eval", "--data", "toy", "--weights", str(path), "--clips", "2",
+                                   "--threads", "1", "--video", "none"])
+    assert res.exit_code == 2 and "--video" in res.output
+
+
+def test_video_condition_ablation_swaps_only_the_silhouettes(clips):
+    from model.train.evaluate import with_video_condition
+
+    items = clips[:3]
+    assert with_video_condition(items, "own") == list(items)
+    other = with_video_condition(items, "other")
+    blank = with_video_condition(items, "blank")
+    for i, (c, o, b) in enumerate(zip(items, other, blank, strict=True)):
+        assert torch.equal(o.pooled, items[(i + 1) % 3].pooled) and not torch.equal(o.pooled, c.pooled)
+        assert b.pooled.shape == c.pooled.shape and int(b.pooled.max()) == 0
+        for x in (o, b):
+            assert x.pc is c.pc and x.name == c.name
+    with pytest.raises(ValueError):
+        with_video_condition(items, "mirrored")
+    with pytest.raises(ValueError):
+        with_video_condition(items[:1], "other")
 
 
 #################################################################################
