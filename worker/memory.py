@@ -2,7 +2,7 @@
 
 A job allocates and frees a few hundred MiB of NumPy/torch temporaries. glibc keeps freed heap
 pages mapped unless they sit at the top of the heap, so a worker's resident memory after a job
-depends on where the last live allocation happened to land, not on what it still holds: eight
+depends on where the last live allocation happened to land, not on what it still holds: six
 fresh warm workers of the same build measured 268-343 MiB of anonymous memory, the whole spread
 in ``[heap]``. ``malloc_trim(0)`` releases the free pages inside the heap as well, so the resident
 figure is the live one (what a memory budget and a leak check should see). Python has no portable
