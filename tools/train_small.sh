@@ -2,10 +2,14 @@
 # Reproduce model/weights/small.safetensors from scratch on the CPU (`make train`).
 #
 # Every step resumes: re-running after an interruption continues from the run directory's caches and
-# last checkpoints (runs/ is git-ignored). Issue 5's budget is <= 3 h of wall time on 2 CPU cores; with
-# the second DiT stage (session 10) the recipe takes about 3.5 h on a CPU with bf16 units, over it. An
-# optional third stage (session 18, a real-heavy data mix; off by default, so the default run reproduces
-# the bundle) adds about 32 min: 3 min of data and 900 DiT steps.
+# last checkpoints (runs/ is git-ignored). The stages stop at step counts, not at wall times, so the recipe
+# is the same on every machine: the VAE stops at step 4,096 of a 4,500-step cosine (where the bundle's VAE
+# stopped, session 3), the DiT runs 3,200 steps, then a second stage of 2,400 (session 10). The *_MIN caps
+# are safety nets well above the measured times; a stage cut by its cap is reported, and its weights are
+# not the bundle's recipe. Issue 5's budget is <= 3 h of wall time on 2 CPU cores; the times measured per
+# stage are in model/weights/README.md (session 21), and RUN/make_train_times.log records each stage's
+# start and end. An optional third stage (session 18, a real-heavy data mix; off by default, so the default
+# run reproduces the bundle) adds about 32 min: 3 min of data and 900 DiT steps.
 #
 #   tools/train_small.sh                       # defaults below
 #   RUN=runs/small DATA=interim VAE_MIN=70 DIT_MIN=60 tools/train_small.sh
@@ -26,14 +30,15 @@ N_TRAIN=${N_TRAIN:-3000}       # training clips
 N_VAL=${N_VAL:-32}            # validation clips used during training
 N_TEST=${N_TEST:-200}         # held-out clips of the acceptance figures
 VAE_STEPS=${VAE_STEPS:-4500}
+VAE_STOP=${VAE_STOP:-4096}    # the VAE stops here, on VAE_STEPS' schedule (0: runs all VAE_STEPS)
 VAE_LR=${VAE_LR:-1e-3}
-VAE_MIN=${VAE_MIN:-50}        # wall-time cap of the VAE stage (minutes; resumable)
+VAE_MIN=${VAE_MIN:-120}       # wall-time cap of the VAE stage (minutes; a safety net, resumable)
 DIT_STEPS=${DIT_STEPS:-3200}
 DIT_LR=${DIT_LR:-5e-4}
-DIT_MIN=${DIT_MIN:-80}
+DIT_MIN=${DIT_MIN:-180}
 DIT2_STEPS=${DIT2_STEPS:-2400} # a second DiT stage, a warm restart from stage 1 (session 10); 0: none
 DIT2_LR=${DIT2_LR:-3e-4}
-DIT2_MIN=${DIT2_MIN:-100}
+DIT2_MIN=${DIT2_MIN:-150}
 TIME_POWER=${TIME_POWER:-2}    # DiT flow times u = U(0,1)^p: more steps near the noise end (session 5)
 # bf16 autocast for the DiT stage where the CPU has bf16 units (AMX / AVX512-BF16: measured 3x faster
 # per step on this project's Xeon); on other CPUs bf16 is emulated and slower, so fp32.
@@ -66,8 +71,33 @@ if [ "$DIT3_STEPS" -gt 0 ] && [ "$DATA" = interim ]; then
     exit 2
 fi
 T="--threads $THREADS"
+VSTOP=()
+if [ "$VAE_STOP" -gt 0 ]; then VSTOP=(--stop-at-step "$VAE_STOP"); fi
 INIT=()
 if [ -n "$INIT_FROM" ]; then INIT=(--init-from "$INIT_FROM"); fi
+
+mkdir -p "$RUN"
+# mark WHAT: one line per stage boundary in RUN/make_train_times.log (UTC time, epoch seconds, what)
+mark() { echo "$(date -u +%FT%TZ) $(date +%s) $*" >> "$RUN/make_train_times.log"; }
+# check_done LOG STEPS NAME: stop (exit 3) when a stage ended before its step count, i.e. at its wall-time
+# cap: the later stages would train on an unfinished one. Running the script again resumes it.
+check_done() {
+    local got
+    got=0
+    if [ -f "$1" ]; then
+        got=$("$BIN/python" -c 'import json, sys
+steps = [r["step"] for r in map(json.loads, open(sys.argv[1])) if r.get("kind") == "train"]
+print(max(steps, default=0))' "$1")
+    fi
+    if [ "$got" -lt "$2" ]; then
+        echo "make train: $3 stopped at step $got of $2 (its wall-time cap); run it again to continue" >&2
+        mark "$3 stopped at step $got of $2"
+        exit 3
+    fi
+}
+VAE_TARGET=$VAE_STEPS
+if [ "$VAE_STOP" -gt 0 ] && [ "$VAE_STOP" -lt "$VAE_STEPS" ]; then VAE_TARGET=$VAE_STOP; fi
+mark "start"
 
 if [ "$DATA" != interim ]; then  # generation resumes from the shards already written
     if [ -z "$STAGE3_FROM" ]; then  # stage 3 trains on its own mix
@@ -94,25 +124,32 @@ link_from_run() {
     done
 }
 if [ -z "$STAGE3_FROM" ]; then
+    mark "prepare"
     "$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split val --clips "$N_VAL" $T
     "$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split train --clips "$N_TRAIN" $T
     "$BIN/rdmesh" train prepare --data "$DATA" --run "$RUN" --split test --clips "$N_TEST" $T
+    mark "vae"
     "$BIN/rdmesh" train vae --data "$DATA" --run "$RUN" --steps "$VAE_STEPS" --lr "$VAE_LR" --minutes "$VAE_MIN" \
-        --no-sample-posterior --train-clips "$N_TRAIN" --val-clips "$N_VAL" "${INIT[@]}" $T
+        "${VSTOP[@]}" --no-sample-posterior --train-clips "$N_TRAIN" --val-clips "$N_VAL" "${INIT[@]}" $T
+    check_done "$RUN/vae_log.jsonl" "$VAE_TARGET" "the VAE stage"
+    mark "latents"
     "$BIN/rdmesh" train latents --data "$DATA" --run "$RUN" --train-clips "$N_TRAIN" --val-clips "$N_VAL" $T
+    mark "dit"
     train_dit "$RUN" "$DIT_STEPS" "$DIT_LR" "$DIT_MIN" "${INIT[@]}"
+    check_done "$RUN/dit_log.jsonl" "$DIT_STEPS" "DiT stage 1"
     FINAL=$RUN
     if [ "$DIT2_STEPS" -gt 0 ]; then
         # Stage 2: a warm restart of the DiT + encoder from stage 1's last state (fresh optimiser, a new
         # warm-up and cosine), in its own run directory that shares stage 1's caches and VAE.
-        # It starts once, from wherever stage 1 stopped (its step count or its time cap); resuming stage 1
-        # later does not restart stage 2 (delete RUN/stage2 for that).
+        # It starts once stage 1 has run all its steps; delete RUN/stage2 to start it again.
         FINAL=$RUN/stage2
         mkdir -p "$FINAL"
         "$BIN/rdmesh" train bundle --run "$RUN" -o "$RUN/stage1.safetensors" --dit last
         link_from_run "$FINAL" config.json prepared_train.pt prepared_val.pt prepared_test.pt latents.pt \
             vae_best.pt vae_last.pt vae_log.jsonl
+        mark "dit stage 2"
         train_dit "$FINAL" "$DIT2_STEPS" "$DIT2_LR" "$DIT2_MIN" --init-from "$RUN/stage1.safetensors"
+        check_done "$FINAL/dit_log.jsonl" "$DIT2_STEPS" "DiT stage 2"
     fi
     if [ "$DIT3_STEPS" -gt 0 ]; then
         "$BIN/rdmesh" train bundle --run "$FINAL" -o "$FINAL/stage2.safetensors" --dit last
@@ -140,9 +177,13 @@ if [ "$DIT3_STEPS" -gt 0 ]; then
         "$BIN/rdmesh" train latents --data "$DATA3" --run "$FINAL" --train-clips "$N_TRAIN" \
             --val-clips "$N_VAL" --stats-from "$STAGE3_FROM" $T
     fi
+    mark "dit stage 3"
     DIT_DATA=$DATA3 VAL_EVERY=300 train_dit "$FINAL" "$DIT3_STEPS" "$DIT3_LR" "$DIT3_MIN" \
         --init-from "$STAGE3_FROM"
+    check_done "$FINAL/dit_log.jsonl" "$DIT3_STEPS" "DiT stage 3"
 fi
+mark "bundle and eval"
 "$BIN/rdmesh" train bundle --run "$FINAL" -o "$OUT" --dit last
 "$BIN/rdmesh" train eval --data "$DATA" --split test --clips "$N_TEST" --weights "$OUT" \
     --cache "$RUN" -o "$FINAL/eval.json" $T
+mark "done"

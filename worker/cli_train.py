@@ -1,7 +1,7 @@
 """``rdmesh train …``: train a model (the ``small`` preset unless ``--preset``) on the synthetic data engine,
 bundle and evaluate it, on the CPU or a CUDA GPU (``--device``, default ``auto``).
 
-    rdmesh train vae     --data DATA --run runs/small [--steps N --batch B --minutes M --bf16 --preset P]
+    rdmesh train vae     --data DATA --run runs/small [--steps N --minutes M --stop-at-step S --bf16 --preset P]
     rdmesh train latents --data DATA --run runs/small
     rdmesh train dit     --data DATA --run runs/small [--steps N --batch B --minutes M --stop-at-step S --bf16]
     rdmesh train bundle  --run runs/small -o model/weights/small.safetensors
@@ -89,6 +89,9 @@ def vae_cmd(
     warmup: int = 100,
     val_every: int = 250,
     minutes: Annotated[float | None, typer.Option(help="stop after this many minutes (resumable)")] = None,
+    stop_at_step: Annotated[
+        int | None, typer.Option(help="stop (and checkpoint) at this step of the --steps schedule (resumable)")
+    ] = None,
     bf16: bool = False,
     sample_posterior: Annotated[bool, typer.Option(help="decode posterior samples (else the means)")] = True,
     init_from: Annotated[str | None, typer.Option(help="warm-start a new run from a bundle's VAE")] = None,
@@ -114,6 +117,7 @@ def vae_cmd(
         warmup=warmup,
         val_every=val_every,
         max_minutes=minutes,
+        stop_at_step=stop_at_step,
         bf16=bf16,
         seed=seed,
         sample_posterior=sample_posterior,

@@ -57,7 +57,7 @@ class DiTTrainConfig:
     bf16: bool = False
     seed: int = 0
     max_minutes: float | None = None  # stop (and checkpoint) after this much wall time in this call
-    stop_at_step: int | None = None  # stop (and checkpoint) at this step (an interruption, for tests)
+    stop_at_step: int | None = None  # stop (and checkpoint) at this step of the schedule (resumable)
     init_from: str | None = None  # a bundle whose DiT and encoder start a new run (warm start)
     # learning-rate factor of the inputs a warm start adds at zero (the encoder's ``cond_*`` embeddings):
     # Adam moves a weight by about lr per step, so at the warm start's small lr they would barely grow

@@ -47,7 +47,7 @@ class VAETrainConfig:
     bf16: bool = False
     seed: int = 0
     max_minutes: float | None = None  # stop (and checkpoint) after this much wall time in this call
-    stop_at_step: int | None = None  # stop (and checkpoint) at this step (an interruption, for tests)
+    stop_at_step: int | None = None  # stop (and checkpoint) at this step of the schedule (resumable)
     init_from: str | None = None  # a bundle whose VAE starts a new run (warm start; fresh optimiser)
     device: str = "cpu"  # "cpu", "cuda[:i]" or "auto" (model.train.device.resolve_device)
     # > 0 (with max_minutes): fit ``steps`` to the time budget from this many timed steps

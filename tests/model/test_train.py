@@ -365,6 +365,32 @@ def test_dit_command_stops_at_a_step_of_its_schedule(trained, tmp_path):
     assert next(r for r in log if r["kind"] == "start")["train"]["stop_at_step"] == 3
 
 
+def test_vae_command_stops_at_a_step_of_its_schedule(trained, tmp_path):
+    """`train vae --steps N --stop-at-step S` (make train's VAE stage: 4,096 of a 4,500-step cosine, whatever
+    the machine's speed): S steps of N's schedule, the stop validated, and a second call adds nothing."""
+    from typer.testing import CliRunner
+
+    from worker.cli import app
+
+    run = _run_dir(trained, tmp_path)
+    for f in ("vae_last.pt", "vae_best.pt", "vae_log.jsonl"):
+        (run / f).unlink(missing_ok=True)
+    argv = ["train", "vae", "--data", "toy", "--run", str(run), "--steps", "6", "--stop-at-step", "3",
+            "--batch", "2", "--lr", "1e-3", "--warmup", "1", "--val-every", "5", "--train-clips", "4",
+            "--val-clips", "2", "--threads", "1", "--no-sample-posterior"]
+    for _ in range(2):
+        res = CliRunner().invoke(app, argv)
+        assert res.exit_code == 0, res.output
+    assert load_checkpoint(run / "vae_last.pt")["step"] == 3
+    log = read_jsonl(run / "vae_log.jsonl")
+    steps = [r for r in log if r["kind"] == "train"]
+    assert [r["step"] for r in steps] == [1, 2, 3]
+    assert steps[-1]["lr"] == pytest.approx(warmup_cosine(2, 6, 1, 1e-3))
+    assert steps[-1]["lr"] != pytest.approx(warmup_cosine(2, 3, 1, 1e-3))
+    assert [r["step"] for r in log if r["kind"] == "val"] == [3]  # the stop is validated, once
+    assert load_checkpoint(run / "vae_best.pt")["step"] == 3
+
+
 def test_fp16_bundle_is_half_the_size(trained, tmp_path):
     t = trained
     args = (t["cfg"], t["vae"], t["dit"], t["enc"], t["stats"])

@@ -1,4 +1,5 @@
-"""`make train`'s script, run for real at a toy size: its optional third stage from the bundled weights.
+"""`make train`'s script, run for real at a toy size: the default stages, and the optional third stage from the
+bundled weights.
 
 `tools/train_small.sh` chains the `rdmesh` commands; this runs its stage-3 path (the real-heavy data mix,
 session 18; off unless ``DIT3_STEPS`` is set) end to end with a handful of generated clips and two DiT steps,
@@ -62,3 +63,28 @@ def test_stage_three_trains_from_a_stage_two_bundle(tmp_path: Path) -> None:
     assert max(r["step"] for r in log if r["kind"] == "train") == 2
     report = json.loads((tmp_path / "run/stage3/eval.json").read_text())
     assert report["clips"] == 2 and set(report["by_source"]) <= {"real", "procedural"}
+
+
+def test_default_recipe_runs_to_its_step_counts_and_stops_at_a_cap(tmp_path: Path) -> None:
+    """Stages 1-2 at a toy size. The VAE stops at VAE_STOP of VAE_STEPS' schedule; a stage that its wall-time
+    cap cuts short stops the script (exit 3) before the next stage trains on it, and running it again resumes."""
+    env = dict(BIN=str(Path(sys.executable).parent), RUN=str(tmp_path / "run"), DATA="interim",  # no generation
+               OUT=str(tmp_path / "out.safetensors"), THREADS="2", N_TRAIN="6", N_VAL="2", N_TEST="2",
+               VAE_STEPS="4", VAE_STOP="3", DIT_STEPS="2", DIT2_STEPS="2")
+    run = tmp_path / "run"
+    cut = _script(dict(env, VAE_MIN="1e-9"))  # the cap is checked before each step: it stops before the first
+    assert cut.returncode == 3, cut.stderr[-4000:]
+    assert "the VAE stage stopped at step 0 of 3" in cut.stderr
+    assert not (run / "latents.pt").exists() and not (run / "dit_log.jsonl").exists()
+
+    res = _script(env)
+    assert res.returncode == 0, res.stderr[-4000:]
+    vae_log = [json.loads(line) for line in (run / "vae_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in vae_log if r["kind"] == "train"] == [1, 2, 3]
+    for d in (run, run / "stage2"):
+        log = [json.loads(line) for line in (d / "dit_log.jsonl").read_text().splitlines()]
+        assert max(r["step"] for r in log if r["kind"] == "train") == 2
+    assert load_bundle(tmp_path / "out.safetensors").config.name == "small"
+    marks = [line.split(" ", 2)[2] for line in (run / "make_train_times.log").read_text().splitlines()]
+    assert marks[0] == "start" and "the VAE stage stopped at step 0 of 3" in marks
+    assert marks[-8:] == ["start", "prepare", "vae", "latents", "dit", "dit stage 2", "bundle and eval", "done"]
