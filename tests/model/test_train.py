@@ -343,7 +343,6 @@ def test_dit_command_stops_at_a_step_of_its_schedule(trained, tmp_path):
     from typer.testing import CliRunner
 
     from model.train.pipeline import stage_latents
-    from model.train.schedule import warmup_cosine
     from worker.cli import app
 
     run = _run_dir(trained, tmp_path)
@@ -355,14 +354,20 @@ def test_dit_command_stops_at_a_step_of_its_schedule(trained, tmp_path):
                                    "--val-every", "3", "--val-gen-clips", "1", "--train-clips", "4",
                                    "--val-clips", "2", "--threads", "1"])
     assert res.exit_code == 0, res.output
-    assert load_checkpoint(run / "dit_last.pt")["step"] == 3
-    log = read_jsonl(run / "dit_log.jsonl")
+    log = _stopped_at_3_of_6(run, "dit")
+    assert next(r for r in log if r["kind"] == "start")["train"]["stop_at_step"] == 3
+
+
+def _stopped_at_3_of_6(run, stage):
+    """The checks of a `--steps 6 --stop-at-step 3 --lr 1e-3 --warmup 1` call: the last state at step 3,
+    trained on the 6-step schedule's cosine, not a 3-step one's. -> the stage's log."""
+    assert load_checkpoint(run / f"{stage}_last.pt")["step"] == 3
+    log = read_jsonl(run / f"{stage}_log.jsonl")
     steps = [r for r in log if r["kind"] == "train"]
     assert [r["step"] for r in steps] == [1, 2, 3]
-    # the cosine of the 6-step schedule, not of a 3-step one
     assert steps[-1]["lr"] == pytest.approx(warmup_cosine(2, 6, 1, 1e-3))
     assert steps[-1]["lr"] != pytest.approx(warmup_cosine(2, 3, 1, 1e-3))
-    assert next(r for r in log if r["kind"] == "start")["train"]["stop_at_step"] == 3
+    return log
 
 
 def test_vae_command_stops_at_a_step_of_its_schedule(trained, tmp_path):
@@ -381,12 +386,7 @@ def test_vae_command_stops_at_a_step_of_its_schedule(trained, tmp_path):
     for _ in range(2):
         res = CliRunner().invoke(app, argv)
         assert res.exit_code == 0, res.output
-    assert load_checkpoint(run / "vae_last.pt")["step"] == 3
-    log = read_jsonl(run / "vae_log.jsonl")
-    steps = [r for r in log if r["kind"] == "train"]
-    assert [r["step"] for r in steps] == [1, 2, 3]
-    assert steps[-1]["lr"] == pytest.approx(warmup_cosine(2, 6, 1, 1e-3))
-    assert steps[-1]["lr"] != pytest.approx(warmup_cosine(2, 3, 1, 1e-3))
+    log = _stopped_at_3_of_6(run, "vae")
     assert [r["step"] for r in log if r["kind"] == "val"] == [3]  # the stop is validated, once
     assert load_checkpoint(run / "vae_best.pt")["step"] == 3
 
