@@ -62,7 +62,13 @@ def test_stage_three_trains_from_a_stage_two_bundle(tmp_path: Path) -> None:
     log = [json.loads(line) for line in (tmp_path / "run/stage3/dit_log.jsonl").read_text().splitlines()]
     assert max(r["step"] for r in log if r["kind"] == "train") == 2
     report = json.loads((tmp_path / "run/stage3/eval.json").read_text())
-    assert report["clips"] == 2 and set(report["by_source"]) <= {"real", "procedural"}
+    assert report["clips"] == 2
+    # by_source splits a split that holds both kinds of clip (model/train/evaluate.py); without the real assets
+    # beside the checkout every clip is procedural
+    if real is None:
+        assert "by_source" not in report
+    else:
+        assert set(report.get("by_source", {})) <= {"real", "procedural"}
 
 
 def test_default_recipe_runs_to_its_step_counts_and_stops_at_a_cap(tmp_path: Path) -> None:
