@@ -83,12 +83,9 @@ mark() { echo "$(date -u +%FT%TZ) $(date +%s) $*" >> "$RUN/make_train_times.log"
 # cap: the later stages would train on an unfinished one. Running the script again resumes it.
 check_done() {
     local got
-    got=0
-    if [ -f "$1" ]; then
-        got=$("$BIN/python" -c 'import json, sys
-steps = [r["step"] for r in map(json.loads, open(sys.argv[1])) if r.get("kind") == "train"]
-print(max(steps, default=0))' "$1")
-    fi
+    got=$("$BIN/python" -c 'import sys
+from model.train.checkpoint import read_jsonl
+print(max((r["step"] for r in read_jsonl(sys.argv[1]) if r.get("kind") == "train"), default=0))' "$1")
     if [ "$got" -lt "$2" ]; then
         echo "make train: $3 stopped at step $got of $2 (its wall-time cap); run it again to continue" >&2
         mark "$3 stopped at step $got of $2"

@@ -15,9 +15,6 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import functools
-import logging
-
-log = logging.getLogger("rdmesh.worker")
 
 
 @functools.cache
