@@ -213,10 +213,46 @@ def embedded_gltf() -> bytes:
     return w.gltf_embedded()
 
 
+def draco_compressed(preserve_order: bool = False) -> bytes:
+    """A Draco-compressed textured grid (``KHR_draco_mesh_compression`` required, positions, UVs and
+    indices only in the compressed data, encoded by DracoPy with 14-bit positions) beside a plain box."""
+    import DracoPy
+
+    w = AssetWriter()
+    v, f, uv = grid_surface(8, seam=True)
+    blob = DracoPy.encode(v, f.astype(np.uint32), tex_coord=uv.astype(np.float64), quantization_bits=14,
+                          preserve_order=preserve_order)
+    dec = DracoPy.decode(blob)  # the accessors declare what the decoder gives (vertices may be reordered)
+    ids = {a["attribute_type"]: a["unique_id"] for a in dec.attributes}  # Draco types: 0 position, 3 UV
+    points = np.asarray(dec.points, dtype=np.float32)
+    accessors = w.doc.setdefault("accessors", [])
+    first = len(accessors)
+    accessors += [
+        {"componentType": 5126, "type": "VEC3", "count": len(points),
+         "min": points.min(0).tolist(), "max": points.max(0).tolist()},
+        {"componentType": 5126, "type": "VEC2", "count": len(points)},
+        {"componentType": 5125, "type": "SCALAR", "count": int(np.asarray(dec.faces).size)},
+    ]
+    prim = {
+        "attributes": {"POSITION": first, "TEXCOORD_0": first + 1},
+        "indices": first + 2,
+        "material": w.material((1.0, 1.0, 1.0, 1.0), textured=True),
+        "extensions": {"KHR_draco_mesh_compression": {
+            "bufferView": w.bin.add_view(blob), "attributes": {"POSITION": ids[0], "TEXCOORD_0": ids[3]}}},
+    }
+    w.node(mesh=w.mesh([prim]))
+    b, bf = box()
+    w.node(mesh=w.mesh([w.primitive(b, bf, material=w.material((0.1, 0.6, 0.9, 1.0)))]), translation=[0, 0, 0.6])
+    w.doc["extensionsUsed"] = ["KHR_draco_mesh_compression"]
+    w.doc["extensionsRequired"] = ["KHR_draco_mesh_compression"]
+    return w.glb()
+
+
 GOOD_CASES = {
     "nodes_with_transforms.glb": nodes_with_transforms,
     "uv_seams_textured.glb": uv_seams_textured,
     "multi_material.glb": multi_material,
     "unindexed_and_strip.glb": unindexed_and_strip,
     "embedded.gltf": embedded_gltf,
+    "draco_compressed.glb": draco_compressed,
 }

@@ -22,6 +22,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
+from worker import draco
 from worker.errors import InvalidMesh, MeshTooLarge
 from worker.gltf_schema import check_structure
 
@@ -41,7 +42,12 @@ TYPE_SIZES = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9
 #: Divisors of normalized integer accessors (glTF 2.0 §3.11).
 NORMALIZE_DIV = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
 #: Extensions we can honour when a file marks them required.
-SUPPORTED_REQUIRED_EXTENSIONS = {"KHR_mesh_quantization", "KHR_texture_transform", "KHR_materials_emissive_strength"}
+SUPPORTED_REQUIRED_EXTENSIONS = {
+    "KHR_mesh_quantization",
+    "KHR_texture_transform",
+    "KHR_materials_emissive_strength",
+    draco.EXTENSION,  # decoded on parsing (worker/draco.py)
+}
 EMBEDDED_PREFIXES = ("data:application/octet-stream;base64,", "data:application/gltf-buffer;base64,")
 
 
@@ -83,8 +89,11 @@ def sniff_gltf(data: bytes) -> str | None:
     return None
 
 
-def parse_gltf(data: bytes, *, max_json_bytes: int = 64 << 20) -> GltfDocument:
-    """Parse GLB or .gltf bytes; every chunk length and buffer size is checked against the data."""
+def parse_gltf(data: bytes, *, max_json_bytes: int = 64 << 20, max_vertices: int | None = None) -> GltfDocument:
+    """Parse GLB or .gltf bytes; every chunk length and buffer size is checked against the data.
+
+    Draco-compressed primitives are decoded here (:func:`worker.draco.decompress`), so the document
+    returned is uncompressed; ``max_vertices`` bounds the vertices they declare before decoding."""
     kind = sniff_gltf(data)
     if kind is None:
         raise InvalidMesh("not_gltf", "the file is neither a GLB nor a glTF JSON document")
@@ -99,7 +108,11 @@ def parse_gltf(data: bytes, *, max_json_bytes: int = 64 << 20) -> GltfDocument:
     check_structure(doc_json)
     buffers = _resolve_buffers(doc_json, bin_chunk, is_glb=kind == "glb")
     _check_images(doc_json)
-    return GltfDocument(json=doc_json, buffers=buffers, is_glb=kind == "glb", file_size=len(data))
+    doc = GltfDocument(json=doc_json, buffers=buffers, is_glb=kind == "glb", file_size=len(data))
+    if draco.uses_draco(doc_json):
+        draco.decompress(doc_json, buffers, lambda i: _buffer_view(doc, i)[0], COMPONENT_DTYPES, TYPE_SIZES,
+                         max_vertices=max_vertices)
+    return doc
 
 
 def _parse_glb(data: bytes, max_json_bytes: int) -> tuple[dict[str, Any], bytes | None]:

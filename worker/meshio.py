@@ -102,7 +102,7 @@ def load_mesh(
     """Load every triangle primitive of every mesh node of a GLB/glTF file, in world space."""
     data = _read_bytes(source, max_file_bytes)
     with _malformed_as_invalid():
-        doc = parse_gltf(data)
+        doc = parse_gltf(data, max_vertices=max_vertices)
         vertices, faces, instances, warnings = _collect(doc, max_vertices=max_vertices)
     if vertices.shape[0] == 0:
         raise InvalidMesh("no_vertices", "the file contains no mesh vertices")

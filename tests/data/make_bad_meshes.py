@@ -16,7 +16,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from tests.gltf_cases import AssetWriter, box  # noqa: E402
+from tests.gltf_cases import AssetWriter, box, draco_compressed  # noqa: E402
 from worker.gltf import write_glb  # noqa: E402
 
 OUT = ROOT / "tests" / "data" / "bad"
@@ -116,13 +116,27 @@ def cases() -> dict[str, tuple[bytes, dict]]:
     nomesh = {"asset": {"version": "2.0"}, "scenes": [{"nodes": [0]}], "nodes": [{"name": "empty"}]}
     out["mesh_no_meshes.glb"] = (_glb_from(nomesh), {"code": "invalid_mesh", "reason": "no_vertices"})
 
-    draco = json.loads(json.dumps(doc))
-    draco["extensionsUsed"] = ["KHR_draco_mesh_compression"]
-    draco["extensionsRequired"] = ["KHR_draco_mesh_compression"]
-    out["mesh_draco_required.glb"] = (
-        _glb_from(draco, bin_data),
+    meshopt = json.loads(json.dumps(doc))
+    meshopt["extensionsUsed"] = ["EXT_meshopt_compression"]
+    meshopt["extensionsRequired"] = ["EXT_meshopt_compression"]
+    out["mesh_meshopt_required.glb"] = (
+        _glb_from(meshopt, bin_data),
         {"code": "invalid_mesh", "reason": "unsupported_extension"},
     )
+
+    # Draco (decoded, worker/draco.py): compressed bytes the decoder refuses, and data that decodes to
+    # fewer vertices than the accessors declare
+    ddoc, dbin = _split(draco_compressed())
+    dprim = ddoc["meshes"][0]["primitives"][0]
+    view = ddoc["bufferViews"][dprim["extensions"]["KHR_draco_mesh_compression"]["bufferView"]]
+    start, length = view.get("byteOffset", 0), view["byteLength"]
+    corrupt = bytearray(dbin)
+    corrupt[start : start + length] = b"\x00" * length
+    out["mesh_draco_corrupt.glb"] = (
+        _glb_from(ddoc, bytes(corrupt)), {"code": "invalid_mesh", "reason": "draco_decode_failed"}
+    )
+    ddoc["accessors"][dprim["attributes"]["POSITION"]]["count"] += 1
+    out["mesh_draco_count_mismatch.glb"] = (_glb_from(ddoc, dbin), {"code": "invalid_mesh", "reason": "malformed"})
 
     broken = bytearray(good)
     json_len = struct.unpack_from("<I", good, 12)[0]

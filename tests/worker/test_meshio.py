@@ -195,6 +195,50 @@ def test_sample_clamps_outside_the_keyframes(tmp_path: Path) -> None:
     np.testing.assert_allclose(sample_animation(out, 9.0), frames[-1], atol=1e-6)
 
 
+# ---------------------------------------------------------------------- Draco
+@pytest.mark.parametrize("preserve_order", [True, False], ids=["encoder_order", "reordered"])
+def test_draco_primitive_decodes_to_the_uncompressed_mesh(preserve_order: bool) -> None:
+    """The decoded grid has the triangles of the grid that was compressed, each corner within the 14-bit
+    quantisation of its position; the extension is gone from the document the export copies."""
+    from scipy.spatial import cKDTree
+
+    from tests.gltf_cases import grid_surface
+
+    mesh = load_mesh(GOOD_CASES["draco_compressed.glb"]() if not preserve_order else _draco(True))
+    v, f, _ = grid_surface(8, seam=True)
+    grid = mesh.instances[0]
+    dec_v = mesh.vertices[grid.start : grid.start + grid.count]
+    dec_f = mesh.faces[(mesh.faces >= grid.start).all(1) & (mesh.faces < grid.start + grid.count).all(1)] - grid.start
+    dist, nearest = cKDTree(v).query(dec_v)
+    step = np.ptp(v, axis=0).max() / (2**14 - 1)
+    assert dist.max() <= step  # each decoded vertex is a grid vertex, within the quantisation
+    key = lambda tri: frozenset(map(tuple, np.round(v[tri], 6)))  # noqa: E731 - a triangle by its corners
+    assert {key(nearest[t]) for t in dec_f} == {key(t) for t in f}
+    if preserve_order:  # the encoder kept the order: vertex i is grid vertex i
+        assert dec_v.shape == v.shape and np.abs(dec_v - v).max() <= step
+    assert "KHR_draco_mesh_compression" not in json.dumps(mesh.document.json)
+    assert mesh.instances[1].count == 24  # the uncompressed box beside it is read as before
+
+
+def _draco(preserve_order: bool) -> bytes:
+    from tests.gltf_cases import draco_compressed
+
+    return draco_compressed(preserve_order=preserve_order)
+
+
+def test_draco_vertex_budget_is_checked_before_decoding(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The vertices a compressed primitive declares count against the budget before the decoder runs."""
+    import DracoPy
+
+    data = GOOD_CASES["draco_compressed.glb"]()  # 72 compressed grid vertices and a 24-vertex box
+    calls = []
+    monkeypatch.setattr(DracoPy, "decode", lambda data: calls.append(data))
+    with pytest.raises(RDMeshError) as info:
+        load_mesh(data, max_vertices=50)
+    assert (info.value.code, info.value.reason) == ("mesh_too_large", "too_many_vertices")
+    assert calls == []
+
+
 # ---------------------------------------------------------------------- bad input
 @pytest.mark.parametrize("name", sorted(MESH_CASES))
 def test_bad_mesh_gives_documented_code(name: str) -> None:
@@ -205,10 +249,11 @@ def test_bad_mesh_gives_documented_code(name: str) -> None:
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(data=st.data())
-def test_mutated_glb_never_crashes(data: st.DataObject) -> None:
-    """Random byte edits of a valid GLB either load or raise our typed error, never anything else."""
-    base = bytearray(GOOD_CASES["multi_material.glb"]())
+@given(data=st.data(), name=st.sampled_from(["multi_material.glb", "draco_compressed.glb"]))
+def test_mutated_glb_never_crashes(data: st.DataObject, name: str) -> None:
+    """Random byte edits of a valid GLB (a Draco one too) either load or raise our typed error, never anything
+    else."""
+    base = bytearray(GOOD_CASES[name]())
     n_edits = data.draw(st.integers(1, 8))
     for _ in range(n_edits):
         pos = data.draw(st.integers(0, len(base) - 1))
@@ -233,7 +278,7 @@ def _json_paths(obj, prefix=()):
             yield from _json_paths(v, (*prefix, i))
 
 
-@pytest.mark.parametrize("name", ["nodes_with_transforms.glb", "multi_material.glb"])
+@pytest.mark.parametrize("name", ["nodes_with_transforms.glb", "multi_material.glb", "draco_compressed.glb"])
 def test_json_value_fuzz_gives_typed_errors(name: str, tmp_path: Path) -> None:
     """Wrong JSON types and dangling references anywhere give invalid_mesh; loads that succeed also export."""
     from worker.gltf import parse_gltf, write_glb
