@@ -49,6 +49,7 @@ from worker.pipeline import (
     _Clock,
     _silhouette_iou,
     base_report,
+    display_orientation,
     output_report,
     overlap_of,
     relative_jump,
@@ -133,7 +134,7 @@ def animate_chained(
             stitch = Stitcher(n, subject.vertices.shape[0])
             pin = pinned_segmentation(win.seg, params)
             first = {"width": int(clip.rgb.shape[2]), "height": int(clip.rgb.shape[1]), "fps": clip.fps,
-                     "segmentation": win.seg.method}
+                     **display_orientation(clip), "segmentation": win.seg.method}
         shift = stitch.add(w, win.seq.astype(np.float32), align=True)
         times[w.start : w.stop] = clip.times
         bounds = union_bounds(bounds, mask_bounds(win.seg.masks))

@@ -451,10 +451,17 @@ def video_report(clip: Any, seg: Any, frames_used: int, mean_area: float | None 
         "width": int(clip.rgb.shape[2]),
         "height": int(clip.rgb.shape[1]),
         "fps": clip.fps,
+        **display_orientation(clip),
         "frames_used": frames_used,
         "segmentation": seg.method,
         "mean_subject_area": float(np.mean(seg.area)) if mean_area is None else mean_area,
     }
+
+
+def display_orientation(clip: Any) -> dict[str, Any]:
+    """The display rotation (counter-clockwise degrees) and mirror applied to the decoded frames."""
+    info = getattr(clip, "info", None)
+    return {"rotation": int(getattr(info, "rotation", 0)), "mirrored": bool(getattr(info, "mirrored", False))}
 
 
 def output_report(times: np.ndarray, stats: Any) -> dict[str, Any]:

@@ -292,6 +292,56 @@ def test_downscale() -> None:
 
 
 # ----------------------------------------------------------------------------------------------
+# Display orientation (phones: landscape pixels plus a display matrix)
+# ----------------------------------------------------------------------------------------------
+
+
+def _coded_frame() -> np.ndarray:
+    """64 x 48 coded pixels with no symmetry: a bright block at the top left, a dimmer one at the right."""
+    img = np.zeros((48, 64, 3), np.uint8)
+    img[4:20, 4:28] = 250
+    img[30:44, 50:60] = 120
+    return img
+
+
+def _oriented_mp4(path: Path, degrees: int, hflip: bool = False, vflip: bool = False, n: int = 4) -> None:
+    import av
+
+    c = av.open(str(path), "w")
+    s = c.add_stream("libx264", rate=24)
+    s.width, s.height, s.pix_fmt = 64, 48, "yuv444p"
+    s.set_display_rotation(degrees, hflip=hflip, vflip=vflip)  # PyAV: counter-clockwise, then the mirrors
+    for _ in range(n):
+        for p in s.encode(av.VideoFrame.from_ndarray(_coded_frame(), format="rgb24")):
+            c.mux(p)
+    for p in s.encode():
+        c.mux(p)
+    c.close()
+
+
+@pytest.mark.parametrize("degrees", [0, 90, 180, -90])
+@pytest.mark.parametrize("flip", ["none", "hflip", "vflip"])
+def test_frames_are_turned_to_their_display_orientation(degrees: int, flip: str, tmp_path: Path) -> None:
+    """Frames come out as a player shows them: the writer's rotation (counter-clockwise), then its mirror."""
+    from worker.video.stream import iter_windows
+    from worker.windows import plan_windows
+
+    path = tmp_path / "turned.mp4"
+    _oriented_mp4(path, degrees, hflip=flip == "hflip", vflip=flip == "vflip")
+    want = np.rot90(_coded_frame(), degrees // 90)
+    want = want[:, ::-1] if flip == "hflip" else want[::-1] if flip == "vflip" else want
+    fr = read_frames(path, num_frames=4)
+    assert fr.rgb.shape[1:3] == want.shape[:2]
+    assert np.abs(fr.rgb[0].astype(int) - want).mean() < 3  # codec noise only; a wrong turn differs by ~60
+    info = probe_video(path)
+    assert (info.width, info.height) == (want.shape[1], want.shape[0])
+    (_, streamed), = list(iter_windows(path, plan_windows(4, 4, 1)))  # the long-video path: one window
+    assert np.array_equal(streamed.rgb, fr.rgb)
+    small = read_frames(path, num_frames=1, max_output_side=32)  # downscaled: the displayed long side is 32
+    assert small.rgb.shape[1:3] == (want.shape[0] // 2, want.shape[1] // 2)
+
+
+# ----------------------------------------------------------------------------------------------
 # Segmentation on synthetic frames
 # ----------------------------------------------------------------------------------------------
 

@@ -13,6 +13,7 @@ import numpy as np
 
 from worker.errors import InvalidParameters, InvalidVideo, UnsupportedMediaType, VideoTooLong
 from worker.video.container import SNIFF_BYTES, check_dims, scan_header, sniff_container
+from worker.video.orientation import Orientation, orientation_of
 from worker.video.types import VideoFrames, VideoInfo, VideoLimits
 
 #: FFmpeg probing caps (bytes and microseconds) when opening a container.
@@ -35,6 +36,8 @@ class OpenedVideo:
         self._first: tuple[int, float, av.VideoFrame] | None = None
         self._gen: Iterator[tuple[int, float, av.VideoFrame]] | None = None
         self.warnings: list[str] = []
+        #: the display orientation, read from the first decoded frame's display matrix (first())
+        self.orientation = Orientation()
         try:
             self._open()
         except BaseException:
@@ -150,6 +153,11 @@ class OpenedVideo:
             self._first = next(self._gen, None)
             if self._first is None:
                 raise InvalidVideo("no_frames", "the video stream has no frames")
+            self.orientation = orientation_of(self._first[2])
+            if not self.orientation.exact:
+                self.warnings.append(
+                    f"the display matrix is not a quarter turn; frames are turned by {self.orientation.degrees} "
+                    "degrees, the nearest")
         return self._first
 
     def _decode(self) -> Iterator[tuple[int, float, av.VideoFrame]]:
@@ -185,7 +193,8 @@ class OpenedVideo:
     def info(self) -> VideoInfo:
         if self._first is not None:
             fr = self._first[2]
-            w, h, pix, alpha = fr.width, fr.height, fr.format.name, has_alpha_format(fr.format)
+            w, h = self.orientation.display_size(fr.width, fr.height)
+            pix, alpha = fr.format.name, has_alpha_format(fr.format)
         else:
             cc = self.stream.codec_context
             w, h, pix = cc.width, cc.height, cc.pix_fmt or ""
@@ -203,6 +212,8 @@ class OpenedVideo:
             has_alpha=alpha,
             pix_fmt=pix,
             time_base=self.time_base,
+            rotation=self.orientation.degrees,
+            mirrored=self.orientation.mirror,
         )
 
     def close(self) -> None:
@@ -255,15 +266,20 @@ def output_size(w: int, h: int, max_output_side: int | None) -> tuple[int, int]:
     return max(1, round(w * s)), max(1, round(h * s))
 
 
-def convert_frame(frame: av.VideoFrame, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray | None]:
-    """RGB uint8 [H,W,3] and alpha uint8 [H,W] (or None) at ``size`` (area-averaged when smaller)."""
+def convert_frame(
+    frame: av.VideoFrame, size: tuple[int, int], orientation: Orientation | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """RGB uint8 [H,W,3] and alpha uint8 [H,W] (or None) at ``size`` (area-averaged when smaller), turned
+    to the display ``orientation`` (``size`` is the displayed size)."""
+    orientation = orientation or Orientation()
+    coded = orientation.coded_size(*size)
     alpha = has_alpha_format(frame.format)
     kw: dict[str, object] = {"format": "rgba" if alpha else "rgb24"}
-    if (frame.width, frame.height) != size:
-        kw.update(width=size[0], height=size[1], interpolation="AREA")
+    if (frame.width, frame.height) != coded:
+        kw.update(width=coded[0], height=coded[1], interpolation="AREA")
     if frame.color_range:
         kw["src_color_range"] = frame.color_range
-    arr = frame.to_ndarray(**kw)
+    arr = orientation.apply(frame.to_ndarray(**kw))
     if alpha:
         return np.ascontiguousarray(arr[..., :3]), np.ascontiguousarray(arr[..., 3])
     return arr, None
@@ -323,7 +339,7 @@ def read_frames(
                 j = converted[index]
                 rgb[k], alpha[k] = rgb[j], alpha[j]
                 continue
-            rgb[k], a = convert_frame(frame, size)
+            rgb[k], a = convert_frame(frame, size, v.orientation)
             if a is not None:
                 alpha[k] = a
                 any_alpha = True

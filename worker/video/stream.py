@@ -98,7 +98,7 @@ def iter_windows(
                 continue
             if count >= n_plan:
                 break
-            rgb, a = convert_frame(frame, size)
+            rgb, a = convert_frame(frame, size, v.orientation)
             if a is None and has_alpha_format(frame.format):
                 a = np.full(rgb.shape[:2], 255, np.uint8)
             buf.append((index, t, rgb, a))

@@ -26,7 +26,7 @@ class VideoInfo:
     format_name: str  # FFmpeg's demuxer name, e.g. "mov,mp4,m4a,3gp,3g2,mj2"
     codec: str  # FFmpeg codec name, e.g. "h264", "vp9", "gif"
     decoder: str  # decoder actually used ("libvpx-vp9" for VP9 with alpha)
-    width: int  # of the first decoded frame when it was decoded, else of the header
+    width: int  # as displayed, of the first decoded frame when it was decoded, else of the header (as coded)
     height: int
     fps: float  # average frame rate; 0.0 when unknown
     duration_s: float | None  # stream duration, else container duration; None when unknown
@@ -34,6 +34,10 @@ class VideoInfo:
     has_alpha: bool  # decoded pixels carry alpha (may still be fully opaque)
     pix_fmt: str  # decoded pixel format, e.g. "yuv420p", "yuva420p", "bgra"
     time_base: Fraction  # of the stream's timestamps
+    # display orientation applied to the decoded pixels (worker/video/orientation.py; known once the first
+    # frame is decoded): counter-clockwise degrees (0, 90, 180, 270), then a horizontal mirror
+    rotation: int = 0
+    mirrored: bool = False
 
 
 @dataclass
