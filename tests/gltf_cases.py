@@ -248,6 +248,26 @@ def draco_compressed(preserve_order: bool = False) -> bytes:
     return w.glb()
 
 
+def webp_texture_required() -> bytes:
+    """A grid textured by a WebP image through EXT_texture_webp only (no PNG fallback: the extension is
+    required, as Blender and gltf-transform write it), with KHR_materials_unlit required too."""
+    from PIL import Image
+
+    w = AssetWriter()
+    v, f, uv = grid_surface(6, seam=True)
+    buf = io.BytesIO()
+    Image.new("RGB", (4, 4), (30, 160, 90)).save(buf, format="WEBP")
+    w.doc.setdefault("images", []).append({"bufferView": w.bin.add_view(buf.getvalue()), "mimeType": "image/webp"})
+    w.doc.setdefault("samplers", []).append({})
+    w.doc.setdefault("textures", []).append({"sampler": 0, "extensions": {"EXT_texture_webp": {"source": 0}}})
+    w.doc["materials"].append({"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}},
+                               "extensions": {"KHR_materials_unlit": {}}})
+    w.node(mesh=w.mesh([w.primitive(v, f, uvs=uv, material=0)]))
+    w.doc["extensionsUsed"] = ["EXT_texture_webp", "KHR_materials_unlit"]
+    w.doc["extensionsRequired"] = ["EXT_texture_webp", "KHR_materials_unlit"]
+    return w.glb()
+
+
 GOOD_CASES = {
     "nodes_with_transforms.glb": nodes_with_transforms,
     "uv_seams_textured.glb": uv_seams_textured,
@@ -255,4 +275,5 @@ GOOD_CASES = {
     "unindexed_and_strip.glb": unindexed_and_strip,
     "embedded.gltf": embedded_gltf,
     "draco_compressed.glb": draco_compressed,
+    "webp_texture_required.glb": webp_texture_required,
 }

@@ -41,12 +41,32 @@ COMPONENT_DTYPES: dict[int, np.dtype] = {
 TYPE_SIZES = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 #: Divisors of normalized integer accessors (glTF 2.0 §3.11).
 NORMALIZE_DIV = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
+#: Extensions of appearance only (textures, materials, lights): the geometry we read does not depend on
+#: them and the export keeps them verbatim, ``extensionsRequired`` included, so a file that requires one
+#: is accepted and its output requires it too. KHR_texture_basisu is not among them: the service's page
+#: (three.js without a KTX2 transcoder) could not show such a result.
+APPEARANCE_EXTENSIONS = {
+    "EXT_texture_webp",
+    "EXT_texture_avif",
+    "KHR_texture_transform",
+    "KHR_lights_punctual",
+    "KHR_materials_anisotropy",
+    "KHR_materials_clearcoat",
+    "KHR_materials_dispersion",
+    "KHR_materials_emissive_strength",
+    "KHR_materials_ior",
+    "KHR_materials_iridescence",
+    "KHR_materials_sheen",
+    "KHR_materials_specular",
+    "KHR_materials_transmission",
+    "KHR_materials_unlit",
+    "KHR_materials_volume",
+}
 #: Extensions we can honour when a file marks them required.
 SUPPORTED_REQUIRED_EXTENSIONS = {
     "KHR_mesh_quantization",
-    "KHR_texture_transform",
-    "KHR_materials_emissive_strength",
     draco.EXTENSION,  # decoded on parsing (worker/draco.py)
+    *APPEARANCE_EXTENSIONS,
 }
 EMBEDDED_PREFIXES = ("data:application/octet-stream;base64,", "data:application/gltf-buffer;base64,")
 

@@ -220,6 +220,22 @@ def test_draco_primitive_decodes_to_the_uncompressed_mesh(preserve_order: bool) 
     assert mesh.instances[1].count == 24  # the uncompressed box beside it is read as before
 
 
+def test_appearance_extensions_pass_through(tmp_path: Path) -> None:
+    """A file that requires texture / material extensions loads, and its export requires them too; one that
+    requires a geometry extension we cannot decode is still refused."""
+    from worker.gltf import parse_gltf
+
+    mesh = load_mesh(GOOD_CASES["webp_texture_required.glb"]())
+    out = tmp_path / "webp.glb"
+    export_animated_glb(mesh, wave_frames(mesh.vertices, 3, 0.05), np.arange(3) / 30, out)
+    doc = parse_gltf(out.read_bytes()).json
+    assert {"EXT_texture_webp", "KHR_materials_unlit"} <= set(doc["extensionsRequired"])
+    assert doc["textures"][0]["extensions"]["EXT_texture_webp"]["source"] == 0
+    with pytest.raises(RDMeshError) as info:
+        load_mesh(BAD_DIR / "mesh_meshopt_required.glb")
+    assert info.value.reason == "unsupported_extension"
+
+
 def _draco(preserve_order: bool) -> bytes:
     from tests.gltf_cases import draco_compressed
 
