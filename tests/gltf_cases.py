@@ -268,6 +268,14 @@ def webp_texture_required() -> bytes:
     return w.glb()
 
 
+def _fixture(name: str):
+    """A committed file of tests/data as a builder (the meshopt fixtures are written by reference encoders)."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent / "data" / name
+    return lambda: path.read_bytes()
+
+
 GOOD_CASES = {
     "nodes_with_transforms.glb": nodes_with_transforms,
     "uv_seams_textured.glb": uv_seams_textured,
@@ -276,4 +284,6 @@ GOOD_CASES = {
     "embedded.gltf": embedded_gltf,
     "draco_compressed.glb": draco_compressed,
     "webp_texture_required.glb": webp_texture_required,
+    "meshopt_gltfpack.glb": _fixture("meshopt/gltfpack.glb"),
+    "meshopt_gltf_transform.glb": _fixture("meshopt/gltf_transform.glb"),
 }

@@ -22,7 +22,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from worker import draco
+from worker import draco, meshopt
 from worker.errors import InvalidMesh, MeshTooLarge
 from worker.gltf_schema import check_structure
 
@@ -66,8 +66,11 @@ APPEARANCE_EXTENSIONS = {
 SUPPORTED_REQUIRED_EXTENSIONS = {
     "KHR_mesh_quantization",
     draco.EXTENSION,  # decoded on parsing (worker/draco.py)
+    meshopt.EXTENSION,  # decoded on parsing (worker/meshopt.py)
     *APPEARANCE_EXTENSIONS,
 }
+#: Cap on the bytes that compressed buffer views (meshopt) may decode to, checked before decoding.
+MAX_DECODED_BYTES = 512 << 20
 EMBEDDED_PREFIXES = ("data:application/octet-stream;base64,", "data:application/gltf-buffer;base64,")
 
 
@@ -126,9 +129,12 @@ def parse_gltf(data: bytes, *, max_json_bytes: int = 64 << 20, max_vertices: int
         bin_chunk = None
     _check_asset(doc_json)
     check_structure(doc_json)
-    buffers = _resolve_buffers(doc_json, bin_chunk, is_glb=kind == "glb")
+    placeholders = meshopt.fallback_buffers(doc_json) if meshopt.uses_meshopt(doc_json) else set()
+    buffers = _resolve_buffers(doc_json, bin_chunk, is_glb=kind == "glb", placeholders=placeholders)
     _check_images(doc_json)
     doc = GltfDocument(json=doc_json, buffers=buffers, is_glb=kind == "glb", file_size=len(data))
+    if placeholders or meshopt.uses_meshopt(doc_json):  # buffer views first: Draco data may sit in one
+        meshopt.decompress(doc_json, buffers, MAX_DECODED_BYTES)
     if draco.uses_draco(doc_json):
         draco.decompress(doc_json, buffers, lambda i: _buffer_view(doc, i)[0], COMPONENT_DTYPES, TYPE_SIZES,
                          max_vertices=max_vertices)
@@ -194,7 +200,10 @@ def _check_asset(doc: dict[str, Any]) -> None:
             raise InvalidMesh("malformed", f"'{key}' must be a list")
 
 
-def _resolve_buffers(doc: dict[str, Any], bin_chunk: bytes | None, *, is_glb: bool) -> list[bytes]:
+def _resolve_buffers(
+    doc: dict[str, Any], bin_chunk: bytes | None, *, is_glb: bool, placeholders: set[int] | frozenset = frozenset()
+) -> list[bytes]:
+    """The bytes of every buffer; ``placeholders`` (meshopt fallback buffers) hold none."""
     out: list[bytes] = []
     for i, buf in enumerate(doc.get("buffers", [])):
         if not isinstance(buf, dict):
@@ -203,6 +212,9 @@ def _resolve_buffers(doc: dict[str, Any], bin_chunk: bytes | None, *, is_glb: bo
         if not isinstance(byte_length, int) or byte_length < 0:
             raise InvalidMesh("malformed", f"buffer {i} has no valid byteLength")
         uri = buf.get("uri")
+        if i in placeholders and uri is None and not (is_glb and i == 0 and bin_chunk is not None):
+            out.append(b"")  # stands in for decompressed views, which meshopt.decompress repoints
+            continue
         if uri is None:
             if not is_glb or i != 0 or bin_chunk is None:
                 raise InvalidMesh("missing_buffer", f"buffer {i} has no data (no uri and no GLB BIN chunk)")

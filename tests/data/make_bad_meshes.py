@@ -116,12 +116,24 @@ def cases() -> dict[str, tuple[bytes, dict]]:
     nomesh = {"asset": {"version": "2.0"}, "scenes": [{"nodes": [0]}], "nodes": [{"name": "empty"}]}
     out["mesh_no_meshes.glb"] = (_glb_from(nomesh), {"code": "invalid_mesh", "reason": "no_vertices"})
 
-    meshopt = json.loads(json.dumps(doc))
-    meshopt["extensionsUsed"] = ["EXT_meshopt_compression"]
-    meshopt["extensionsRequired"] = ["EXT_meshopt_compression"]
-    out["mesh_meshopt_required.glb"] = (
-        _glb_from(meshopt, bin_data),
+    basisu = json.loads(json.dumps(doc))
+    basisu["extensionsUsed"] = ["KHR_texture_basisu"]
+    basisu["extensionsRequired"] = ["KHR_texture_basisu"]
+    out["mesh_ktx2_required.glb"] = (
+        _glb_from(basisu, bin_data),
         {"code": "invalid_mesh", "reason": "unsupported_extension"},
+    )
+
+    # meshopt (decoded, worker/meshopt.py): the fixture's compressed bytes zeroed past each stream's header
+    mdoc, mbin = _split((ROOT / "tests" / "data" / "meshopt" / "gltfpack.glb").read_bytes())
+    corrupt = bytearray(mbin)
+    for view in mdoc["bufferViews"]:
+        ext = view.get("extensions", {}).get("EXT_meshopt_compression")
+        if ext:
+            start = ext.get("byteOffset", 0)
+            corrupt[start + 1 : start + ext["byteLength"]] = b"\xff" * (ext["byteLength"] - 1)
+    out["mesh_meshopt_corrupt.glb"] = (
+        _glb_from(mdoc, bytes(corrupt)), {"code": "invalid_mesh", "reason": "meshopt_decode_failed"}
     )
 
     # Draco (decoded, worker/draco.py): compressed bytes the decoder refuses, and data that decodes to

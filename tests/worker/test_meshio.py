@@ -232,8 +232,71 @@ def test_appearance_extensions_pass_through(tmp_path: Path) -> None:
     assert {"EXT_texture_webp", "KHR_materials_unlit"} <= set(doc["extensionsRequired"])
     assert doc["textures"][0]["extensions"]["EXT_texture_webp"]["source"] == 0
     with pytest.raises(RDMeshError) as info:
-        load_mesh(BAD_DIR / "mesh_meshopt_required.glb")
+        load_mesh(BAD_DIR / "mesh_ktx2_required.glb")
     assert info.value.reason == "unsupported_extension"
+
+
+MESHOPT_DIR = ROOT / "tests" / "data" / "meshopt"
+
+
+def _accessor_by_use(doc) -> dict[str, np.ndarray]:
+    """Every accessor a document's meshes and animations read, keyed by where it is used (accessor numbering
+    differs between writers)."""
+    out = {}
+    for mi, m in enumerate(doc.json["meshes"]):
+        for pi, p in enumerate(m["primitives"]):
+            for sem, acc in p["attributes"].items():
+                out[f"mesh {mi} primitive {pi} {sem}"] = doc.accessor(acc)
+            if "indices" in p:
+                out[f"mesh {mi} primitive {pi} indices"] = doc.accessor(p["indices"])
+    for ai, anim in enumerate(doc.json.get("animations", [])):
+        for si, smp in enumerate(anim["samplers"]):
+            out[f"animation {ai} sampler {si} input"] = doc.accessor(smp["input"])
+            out[f"animation {ai} sampler {si} output"] = doc.accessor(smp["output"])
+    return out
+
+
+@pytest.mark.parametrize("name", ["gltfpack", "gltf_transform"])
+def test_meshopt_decodes_like_the_reference_decoder(name: str) -> None:
+    """Each fixture (written by gltfpack or gltf-transform, every mode and filter of EXT_meshopt_compression
+    among them) decodes to exactly what the reference decoder (meshoptimizer, through gltf-transform's
+    `copy`) wrote for it: every attribute, index and animation accessor, and so the mesh we read."""
+    ours = load_mesh(MESHOPT_DIR / f"{name}.glb")
+    ref = load_mesh(MESHOPT_DIR / f"{name}_decoded.glb")
+    assert np.array_equal(ours.vertices, ref.vertices) and np.array_equal(ours.faces, ref.faces)
+    a, b = _accessor_by_use(ours.document), _accessor_by_use(ref.document)
+    assert a.keys() == b.keys() and len(a) >= 8
+    for key in a:
+        assert a[key].dtype == b[key].dtype and np.array_equal(a[key], b[key]), key
+    assert "EXT_meshopt_compression" not in json.dumps(ours.document.json)
+
+
+def test_meshopt_filters_and_modes_are_covered() -> None:
+    """The fixtures hold every mode and filter, so the reference comparison above exercises each."""
+    from worker.gltf import parse_gltf
+
+    seen = set()
+    for name in ("gltfpack", "gltf_transform"):
+        data = (MESHOPT_DIR / f"{name}.glb").read_bytes()
+        doc = json.loads(data[20 : 20 + int.from_bytes(data[12:16], "little")])
+        for view in doc["bufferViews"]:
+            ext = view.get("extensions", {}).get("EXT_meshopt_compression")
+            if ext:
+                seen.add((ext["mode"], ext.get("filter", "NONE"), ext["byteStride"]))
+        parse_gltf(data)  # and it parses
+    modes = {m for m, _, _ in seen}
+    filters = {(f, s) for _, f, s in seen}
+    assert modes == {"ATTRIBUTES", "TRIANGLES", "INDICES"}
+    assert {("OCTAHEDRAL", 4), ("OCTAHEDRAL", 8), ("QUATERNION", 8), ("EXPONENTIAL", 12)} <= filters
+
+
+def test_meshopt_decoded_size_is_bounded_before_decoding(monkeypatch: pytest.MonkeyPatch) -> None:
+    import worker.gltf
+
+    monkeypatch.setattr(worker.gltf, "MAX_DECODED_BYTES", 1000)
+    with pytest.raises(RDMeshError) as info:
+        load_mesh(MESHOPT_DIR / "gltfpack.glb")
+    assert (info.value.code, info.value.reason) == ("mesh_too_large", "file_too_large")
 
 
 def _draco(preserve_order: bool) -> bytes:
@@ -265,7 +328,7 @@ def test_bad_mesh_gives_documented_code(name: str) -> None:
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(data=st.data(), name=st.sampled_from(["multi_material.glb", "draco_compressed.glb"]))
+@given(data=st.data(), name=st.sampled_from(["multi_material.glb", "draco_compressed.glb", "meshopt_gltfpack.glb"]))
 def test_mutated_glb_never_crashes(data: st.DataObject, name: str) -> None:
     """Random byte edits of a valid GLB (a Draco one too) either load or raise our typed error, never anything
     else."""
@@ -294,7 +357,9 @@ def _json_paths(obj, prefix=()):
             yield from _json_paths(v, (*prefix, i))
 
 
-@pytest.mark.parametrize("name", ["nodes_with_transforms.glb", "multi_material.glb", "draco_compressed.glb"])
+@pytest.mark.parametrize(
+    "name", ["nodes_with_transforms.glb", "multi_material.glb", "draco_compressed.glb", "meshopt_gltf_transform.glb"]
+)
 def test_json_value_fuzz_gives_typed_errors(name: str, tmp_path: Path) -> None:
     """Wrong JSON types and dangling references anywhere give invalid_mesh; loads that succeed also export."""
     from worker.gltf import parse_gltf, write_glb
