@@ -212,8 +212,10 @@ def _resolve_buffers(
         if not isinstance(byte_length, int) or byte_length < 0:
             raise InvalidMesh("malformed", f"buffer {i} has no valid byteLength")
         uri = buf.get("uri")
-        if i in placeholders and uri is None and not (is_glb and i == 0 and bin_chunk is not None):
-            out.append(b"")  # stands in for decompressed views, which meshopt.decompress repoints
+        if i in placeholders and not (uri is None and is_glb and i == 0 and bin_chunk is not None):
+            # stands in for decompressed views, which meshopt.decompress repoints: its data (a fallback
+            # file beside a .gltf, or none at all) is never read
+            out.append(b"")
             continue
         if uri is None:
             if not is_glb or i != 0 or bin_chunk is None:

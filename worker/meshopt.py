@@ -36,8 +36,9 @@ def uses_meshopt(doc_json: dict[str, Any]) -> bool:
 
 
 def fallback_buffers(doc_json: dict[str, Any]) -> set[int]:
-    """Buffers that only stand in for decompressed data: marked ``fallback``, or without data of their own
-    (no URI, not the GLB chunk) in a file that requires the extension. They need no bytes."""
+    """Buffers that only stand in for decompressed data: marked ``fallback`` (whatever their URI: such a file
+    is never read), or without data of their own (no URI, not the GLB chunk) in a file that requires the
+    extension. They need no bytes."""
     required = EXTENSION in (doc_json.get("extensionsRequired") or [])
     out = set()
     for i, buf in enumerate(doc_json.get("buffers", []) or []):

@@ -290,6 +290,25 @@ def test_meshopt_filters_and_modes_are_covered() -> None:
     assert {("OCTAHEDRAL", 4), ("OCTAHEDRAL", 8), ("QUATERNION", 8), ("EXPONENTIAL", 12)} <= filters
 
 
+def test_meshopt_fallback_buffer_is_never_read(tmp_path: Path) -> None:
+    """A fallback buffer that names a file beside the glTF (as gltfpack writes for .gltf output) is not read:
+    the compressed views replace everything it would hold. The export holds one buffer."""
+    from worker.gltf import parse_gltf, write_glb
+
+    data = (MESHOPT_DIR / "gltfpack.glb").read_bytes()
+    n = int.from_bytes(data[12:16], "little")
+    doc, bin_data = json.loads(data[20 : 20 + n]), data[20 + n + 8 :]
+    fallback = [b for b in doc["buffers"] if b.get("extensions", {}).get("EXT_meshopt_compression", {}).get("fallback")]
+    assert fallback
+    for buf in fallback:
+        buf["uri"] = "missing.fallback.bin"
+    mesh = load_mesh(write_glb(doc, bin_data))
+    assert np.array_equal(mesh.vertices, load_mesh(MESHOPT_DIR / "gltfpack_decoded.glb").vertices)
+    out = tmp_path / "out.glb"
+    export_animated_glb(mesh, wave_frames(mesh.vertices, 3, 0.05), np.arange(3) / 30, out)
+    assert len(parse_gltf(out.read_bytes()).json["buffers"]) == 1
+
+
 def test_meshopt_decoded_size_is_bounded_before_decoding(monkeypatch: pytest.MonkeyPatch) -> None:
     import worker.gltf
 
