@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from worker.errors import InvalidMesh, MeshTooLarge
+from worker.gltf_ext import drop_from, drop_from_lists
 
 EXTENSION = "KHR_draco_mesh_compression"
 
@@ -101,19 +102,12 @@ def decompress(
                     {"componentType": 5125, "type": "SCALAR", "count": int(flat.size)})
                 doc_json["accessors"][-1]["bufferView"] = add_view(flat.astype("<u4"), 34963)
                 prim["indices"] = len(doc_json["accessors"]) - 1
-        del prim["extensions"][EXTENSION]
-        if not prim["extensions"]:
-            del prim["extensions"]
+        drop_from(prim, EXTENSION)
     if todo:
         doc_json.setdefault("buffers", []).append({"byteLength": len(out)})
         buffers.append(bytes(out))
     if not uses_draco(doc_json):
-        for key in ("extensionsUsed", "extensionsRequired"):
-            names = [e for e in doc_json.get(key, []) or [] if e != EXTENSION]
-            if names:
-                doc_json[key] = names
-            else:
-                doc_json.pop(key, None)
+        drop_from_lists(doc_json, EXTENSION)
     return len(todo)
 
 

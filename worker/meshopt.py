@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from worker.errors import InvalidMesh
+from worker.gltf_ext import drop_from, drop_from_lists
 
 EXTENSION = "EXT_meshopt_compression"
 _MODES = {"ATTRIBUTES", "TRIANGLES", "INDICES"}
@@ -80,23 +81,14 @@ def decompress(doc_json: dict[str, Any], buffers: list[bytes], max_bytes: int) -
         out.extend(b"\x00" * (-len(out) % 16))
         view["buffer"], view["byteOffset"], view["byteLength"] = new_buffer, len(out), int(decoded.size)
         out.extend(decoded.tobytes())
-        del view["extensions"][EXTENSION]
-        if not view["extensions"]:
-            del view["extensions"]
+        drop_from(view, EXTENSION)
     if todo:
         doc_json.setdefault("buffers", []).append({"byteLength": len(out)})
         buffers.append(bytes(out))
     for buf in doc_json.get("buffers", []) or []:
-        if isinstance(buf, dict) and EXTENSION in (buf.get("extensions") or {}):
-            del buf["extensions"][EXTENSION]
-            if not buf["extensions"]:
-                del buf["extensions"]
-    for key in ("extensionsUsed", "extensionsRequired"):
-        names = [e for e in doc_json.get(key, []) or [] if e != EXTENSION]
-        if names:
-            doc_json[key] = names
-        else:
-            doc_json.pop(key, None)
+        if isinstance(buf, dict):
+            drop_from(buf, EXTENSION)
+    drop_from_lists(doc_json, EXTENSION)
     return len(todo)
 
 

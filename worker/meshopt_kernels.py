@@ -93,6 +93,35 @@ def _varint(data, pos, end):  # pragma: no cover - jit compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _explicit(data, pos, end, last):  # pragma: no cover - jit compiled
+    """(index, next position) of an explicit index: a zigzag LEB128 delta from ``last`` (position -1: past end)."""
+    v, pos = _varint(data, pos, end)
+    if pos < 0:
+        return last, -1
+    delta = (-(v >> 1) - 1) if v & 1 else (v >> 1)
+    return (last + delta) & 0xFFFFFFFF, pos
+
+
+@numba.njit(cache=True, nogil=True)
+def _pick(sel, nxt, verts, vo, data, dpos, aux, last):  # pragma: no cover - jit compiled
+    """Index ``b`` or ``c`` of a 0xfY / 0xfe / 0xff triangle by its nibble: 0 the next new index, 1-14 the
+    vertex FIFO, 15 an explicit index. Returns (index, nxt, dpos, last); dpos -1 when the data runs out."""
+    if sel == 0:
+        return nxt, nxt + 1, dpos, last
+    if sel < 0xF:
+        return verts[(vo - sel) & 15], nxt, dpos, last
+    last, dpos = _explicit(data, dpos, aux, last)
+    return last, nxt, dpos, last
+
+
+@numba.njit(cache=True, nogil=True)
+def _push_edge(edge_a, edge_b, eo, x, y):  # pragma: no cover - jit compiled
+    edge_a[eo & 15] = x
+    edge_b[eo & 15] = y
+    return eo + 1
+
+
+@numba.njit(cache=True, nogil=True)
 def triangles(data, count, out):  # pragma: no cover - jit compiled
     n = data.shape[0]
     ntri = count // 3
@@ -132,20 +161,14 @@ def triangles(data, count, out):  # pragma: no cover - jit compiled
                 verts[vo & 15] = c
                 vo += 1
             else:
-                v, dpos = _varint(data, dpos, aux)
+                last, dpos = _explicit(data, dpos, aux, last)
                 if dpos < 0:
                     return 2
-                delta = (-(v >> 1) - 1) if v & 1 else (v >> 1)
-                last = (last + delta) & 0xFFFFFFFF
                 c = last
                 verts[vo & 15] = c
                 vo += 1
-            edge_a[eo & 15] = c
-            edge_b[eo & 15] = b
-            eo += 1
-            edge_a[eo & 15] = a
-            edge_b[eo & 15] = c
-            eo += 1
+            eo = _push_edge(edge_a, edge_b, eo, c, b)
+            eo = _push_edge(edge_a, edge_b, eo, a, c)
         else:
             if lo < 0xE:
                 zw = np.int64(data[aux + lo])
@@ -161,48 +184,22 @@ def triangles(data, count, out):  # pragma: no cover - jit compiled
             z = zw >> 4
             w = zw & 0xF
             if explicit_a:
-                v, dpos = _varint(data, dpos, aux)
+                last, dpos = _explicit(data, dpos, aux, last)
                 if dpos < 0:
                     return 2
-                delta = (-(v >> 1) - 1) if v & 1 else (v >> 1)
-                last = (last + delta) & 0xFFFFFFFF
                 a = last
             else:
                 a = nxt
                 nxt += 1
-            if z == 0:
-                b = nxt
-                nxt += 1
-            elif z < 0xF:
-                b = verts[(vo - z) & 15]
-            else:
-                v, dpos = _varint(data, dpos, aux)
-                if dpos < 0:
-                    return 2
-                delta = (-(v >> 1) - 1) if v & 1 else (v >> 1)
-                last = (last + delta) & 0xFFFFFFFF
-                b = last
-            if w == 0:
-                c = nxt
-                nxt += 1
-            elif w < 0xF:
-                c = verts[(vo - w) & 15]
-            else:
-                v, dpos = _varint(data, dpos, aux)
-                if dpos < 0:
-                    return 2
-                delta = (-(v >> 1) - 1) if v & 1 else (v >> 1)
-                last = (last + delta) & 0xFFFFFFFF
-                c = last
-            edge_a[eo & 15] = b
-            edge_b[eo & 15] = a
-            eo += 1
-            edge_a[eo & 15] = c
-            edge_b[eo & 15] = b
-            eo += 1
-            edge_a[eo & 15] = a
-            edge_b[eo & 15] = c
-            eo += 1
+            b, nxt, dpos, last = _pick(z, nxt, verts, vo, data, dpos, aux, last)
+            if dpos < 0:
+                return 2
+            c, nxt, dpos, last = _pick(w, nxt, verts, vo, data, dpos, aux, last)
+            if dpos < 0:
+                return 2
+            eo = _push_edge(edge_a, edge_b, eo, b, a)
+            eo = _push_edge(edge_a, edge_b, eo, c, b)
+            eo = _push_edge(edge_a, edge_b, eo, a, c)
             verts[vo & 15] = a
             vo += 1
             if z == 0 or z == 0xF:
