@@ -15,8 +15,8 @@ paths:
         parameters; the job is queued.
 
 
-        ``video`` may also be a still image (PNG, JPEG, WebP): pose retargeting, whose
-        results add
+        ``video`` may also be a still image (PNG, JPEG, WebP, AVIF): pose retargeting,
+        whose results add
 
         ``posed.glb``. A video longer than the model''s window is animated in chained
         windows
@@ -116,7 +116,8 @@ paths:
                   type: string
                   format: binary
                   description: 'The motion: MP4/MOV, WebM/MKV or GIF; or a still image
-                    (PNG, JPEG, WebP) to pose the mesh like (sniffed, not by name).'
+                    (PNG, JPEG, WebP, AVIF) to pose the mesh like (sniffed, not by
+                    name).'
                 params:
                   type: string
                   description: AnimateParams as a JSON object (alternative to the

@@ -133,7 +133,7 @@ def multipart_request_body() -> dict[str, Any]:
                             "type": "string",
                             "format": "binary",
                             "description": "The motion: MP4/MOV, WebM/MKV or GIF; or a still image (PNG, "
-                            "JPEG, WebP) to pose the mesh like (sniffed, not by name).",
+                            "JPEG, WebP, AVIF) to pose the mesh like (sniffed, not by name).",
                         },
                         "params": {
                             "type": "string",

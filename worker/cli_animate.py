@@ -59,7 +59,7 @@ class _Bar:
 def animate(
     mesh: Annotated[Path, typer.Argument(help="The static mesh: .glb or .gltf with embedded buffers.")],
     video: Annotated[
-        Path, typer.Argument(help="The motion: .mp4, .mov, .webm or .gif; or a still image (.png, .jpg, .webp).")
+        Path, typer.Argument(help="The motion: .mp4, .mov, .webm or .gif; or a still image (.png, .jpg, .webp, .avif).")
     ],
     out: Annotated[Path, typer.Option("-o", "--out", help="The animated GLB to write.")] = Path("animation.glb"),
     preset: Annotated[

@@ -1,7 +1,8 @@
-"""Still images (PNG, JPEG, WebP) as the "video" of a job: pose retargeting (issue 11).
+"""Still images (PNG, JPEG, WebP, AVIF) as the "video" of a job: pose retargeting (issue 11).
 
 The file is sniffed from its first bytes (never its name): PNG (``89 50 4E 47 0D 0A 1A 0A``), JPEG
-(``FF D8 FF``) or WebP (``RIFF....WEBP``). Pillow opens it restricted to that one format; the frame
+(``FF D8 FF``), WebP (``RIFF....WEBP``) or AVIF (an ISO-BMFF ``ftyp`` box with the ``avif`` / ``avis``
+brand). Pillow opens it restricted to that one format (AVIF through its own plugin, Pillow >= 11.3); the frame
 size in the header is checked against the :class:`worker.video.VideoLimits` before any pixel is
 decoded; a JPEG's EXIF orientation is applied (phone photos); an animated PNG or WebP gives its
 first frame (with a warning). The result is a one-frame :class:`worker.video.VideoFrames` (alpha
@@ -28,27 +29,35 @@ from worker.video import Segmentation, VideoFrames, VideoLimits, segment
 from worker.video.container import check_dims
 from worker.video.segment import uniform_background
 
-ImageFormat = Literal["png", "jpeg", "webp"]
-_PIL_FORMAT = {"png": "PNG", "jpeg": "JPEG", "webp": "WEBP"}
+ImageFormat = Literal["png", "jpeg", "webp", "avif"]
+_PIL_FORMAT = {"png": "PNG", "jpeg": "JPEG", "webp": "WEBP", "avif": "AVIF"}
+#: ISO-BMFF brands of an AVIF image (a still, or an image sequence whose first frame is used)
+_AVIF_BRANDS = {b"avif", b"avis"}
 #: Frame rate given to the one-frame clip (only its time 0 matters).
 IMAGE_FPS = 30.0
 
 
 def sniff_image(head: bytes) -> ImageFormat | None:
-    """The still-image format of a file from its first bytes (>= 12), or None."""
+    """The still-image format of a file from its first bytes (>= 12; an AVIF's compatible brands are looked
+    for in the first 64), or None."""
     if head[:8] == b"\x89PNG\r\n\x1a\n":
         return "png"
     if head[:3] == b"\xff\xd8\xff":
         return "jpeg"
     if len(head) >= 12 and head[:4] == b"RIFF" and head[8:12] == b"WEBP":
         return "webp"
+    if len(head) >= 16 and head[4:8] == b"ftyp":
+        size = int.from_bytes(head[:4], "big")
+        brands = [head[8:12]] + [head[i : i + 4] for i in range(16, min(size, len(head)) - 3, 4)]
+        if any(b in _AVIF_BRANDS for b in brands):
+            return "avif"
     return None
 
 
 def image_format(path: str | os.PathLike[str]) -> ImageFormat | None:
     """:func:`sniff_image` of the file at ``path``."""
     with open(path, "rb") as f:
-        return sniff_image(f.read(16))
+        return sniff_image(f.read(64))
 
 
 @dataclass(frozen=True)
@@ -68,7 +77,7 @@ def _open(path: str | os.PathLike[str], limits: VideoLimits):  # noqa: ANN202 - 
 
     fmt = image_format(path)
     if fmt is None:
-        raise InvalidVideo("corrupt_image", "not a PNG, JPEG or WebP image")
+        raise InvalidVideo("corrupt_image", "not a PNG, JPEG, WebP or AVIF image")
     try:
         with _warnings.catch_warnings():
             _warnings.simplefilter("error", Image.DecompressionBombWarning)

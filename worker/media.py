@@ -27,12 +27,12 @@ class MediaInfo:
 
     @property
     def container(self) -> str:
-        """The sniffed format: "mov", "matroska", "gif", "png", "jpeg" or "webp"."""
+        """The sniffed format: "mov", "matroska", "gif", "png", "jpeg", "webp" or "avif"."""
         return self.video.container if self.video is not None else self.image.format  # type: ignore[union-attr]
 
 
 def media_kind(path: str | os.PathLike[str]) -> MediaKind:
-    """"image" for a PNG, JPEG or WebP file, else "video" (whose reader refuses what it cannot read)."""
+    """"image" for a PNG, JPEG, WebP or AVIF file, else "video" (whose reader refuses what it cannot read)."""
     return "image" if image_format(path) is not None else "video"
 
 
@@ -48,5 +48,5 @@ def probe_media(path: str | os.PathLike[str], limits: VideoLimits | None = None)
             raise
         raise UnsupportedMediaType(
             "unrecognized_format",
-            "neither a video (MP4/MOV, WebM/Matroska, GIF) nor an image (PNG, JPEG, WebP)",
+            "neither a video (MP4/MOV, WebM/Matroska, GIF) nor an image (PNG, JPEG, WebP, AVIF)",
         ) from None

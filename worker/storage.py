@@ -3,7 +3,7 @@
 Layout (DESIGN.md §6)::
 
     <root>/jobs/<id>/job.json          the job's manifest, written once by the API before it is queued
-    <root>/jobs/<id>/input/            mesh.glb|mesh.gltf and video.mp4|.mkv|.gif|.png|.jpg|.webp (sniffed names)
+    <root>/jobs/<id>/input/            mesh.glb|mesh.gltf and video.mp4|.mkv|.gif|.png|.jpg|.webp|.avif (sniffed names)
     <root>/jobs/<id>/{work}/<attempt>/ what one attempt writes while it runs (never served)
     <root>/jobs/<id>/output/           animation.glb, posed.glb (images), preview.mp4, report.json, moved in by rename
     <root>/jobs/<id>/status.json       the terminal state, written by the worker (a durable copy of Redis)

@@ -10,7 +10,7 @@ The checks are the worker's own, so an accepted upload never fails later for a r
 triangles, finite positions, welding), :func:`worker.video.probe_video` with the video limits, and
 the decode of the frames of the job's first window (at most T, from ``start``/``span``) at a reduced
 size, which is what catches a stream that only breaks after its first frame; a longer video's frames
-are counted from its packets (no decoding) to plan its windows. A still image (PNG, JPEG, WebP) is
+are counted from its packets (no decoding) to plan its windows. A still image (PNG, JPEG, WebP, AVIF) is
 decoded and segmented as the job will (one frame is cheap), so an image without a subject is refused
 here.
 

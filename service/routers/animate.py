@@ -18,7 +18,7 @@ from worker.gltf import sniff_gltf
 from worker.params import AnimateParams
 
 router = APIRouter(tags=["jobs"])
-VIDEO_EXT = {"mov": "mp4", "matroska": "mkv", "gif": "gif", "png": "png", "jpeg": "jpg", "webp": "webp"}
+VIDEO_EXT = {"mov": "mp4", "matroska": "mkv", "gif": "gif", "png": "png", "jpeg": "jpg", "webp": "webp", "avif": "avif"}
 
 
 def parse_params(fields: dict[str, str]) -> AnimateParams:
@@ -118,7 +118,7 @@ async def animate(
 ) -> JSONResponse:
     """Upload a mesh (``mesh``) and a video (``video``) with optional parameters; the job is queued.
 
-    ``video`` may also be a still image (PNG, JPEG, WebP): pose retargeting, whose results add
+    ``video`` may also be a still image (PNG, JPEG, WebP, AVIF): pose retargeting, whose results add
     ``posed.glb``. A video longer than the model's window is animated in chained windows
     (``inputs.video.windows`` says how many; ``progress.window`` which one runs).
 

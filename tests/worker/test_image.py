@@ -46,8 +46,16 @@ def test_sniffing_is_by_content(tmp_path, frame0) -> None:
     png = save_image(tmp_path / "a.mp4", frame0, format="PNG")  # a PNG named .mp4 is a PNG
     jpg = save_image(tmp_path / "b.png", frame0, format="JPEG")
     webp = save_image(tmp_path / "c.bin", frame0, format="WEBP")
-    assert [media_kind(p) for p in (png, jpg, webp)] == ["image"] * 3
-    assert [probe_media(p).container for p in (png, jpg, webp)] == ["png", "jpeg", "webp"]
+    avif = save_image(tmp_path / "d.jpg", frame0, format="AVIF")
+    assert [media_kind(p) for p in (png, jpg, webp, avif)] == ["image"] * 4
+    assert [probe_media(p).container for p in (png, jpg, webp, avif)] == ["png", "jpeg", "webp", "avif"]
+    # an ISO-BMFF file of another brand is not an image: an MP4 stays a video, a HEIC is refused as a still
+    assert sniff_image(b"\0\0\0\x18ftypisom\0\0\0\0isomavc1") is None
+    heic = tmp_path / "e.heic"
+    heic.write_bytes(b"\0\0\0\x18ftypheic\0\0\0\0mif1heic" + b"\0" * 64)
+    with pytest.raises(UnsupportedMediaType) as e:
+        probe_media(heic)
+    assert e.value.reason == "still_image" and "HEIC" in e.value.message
     assert media_kind(EXAMPLE / "video.mp4") == "video" and probe_media(EXAMPLE / "video.mp4").container == "mov"
     assert sniff_image(b"GIF89a......") is None and sniff_image(b"RIFF\0\0\0\0WAVEfmt ") is None
     (tmp_path / "t.txt").write_bytes(b"neither a video nor an image" * 10)
@@ -56,13 +64,13 @@ def test_sniffing_is_by_content(tmp_path, frame0) -> None:
     assert e.value.reason == "unrecognized_format" and "image" in e.value.message
 
 
-@pytest.mark.parametrize("fmt", ["PNG", "JPEG", "WEBP"])
+@pytest.mark.parametrize("fmt", ["PNG", "JPEG", "WEBP", "AVIF"])
 def test_read_image_gives_one_frame(tmp_path, frame0, fmt: str) -> None:
-    extra = {"lossless": True} if fmt == "WEBP" else {}
+    extra = {"WEBP": {"lossless": True}, "AVIF": {"quality": 100}}.get(fmt, {})
     path = save_image(tmp_path / f"f.{fmt.lower()}", frame0, format=fmt, **extra)
     clip = read_image(path)
     assert clip.rgb.shape == (1, 384, 384, 3) and clip.alpha is None and clip.times.tolist() == [0.0]
-    tol = 0 if fmt != "JPEG" else 12
+    tol = {"JPEG": 12, "AVIF": 12}.get(fmt, 0)
     assert np.abs(clip.rgb[0].astype(int) - frame0.astype(int)).mean() <= tol
     small = read_image(path, max_output_side=96)
     assert small.rgb.shape == (1, 96, 96, 3) and small.scale == pytest.approx(0.25)

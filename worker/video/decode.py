@@ -59,7 +59,9 @@ class OpenedVideo:
         self.kind = kind
         scan = scan_header(self.file, kind, file_size)
         if scan.still_image:
-            raise UnsupportedMediaType("still_image", "a still image (HEIF/AVIF), not a video")
+            raise UnsupportedMediaType(
+                "still_image", "a still image (HEIF/AVIF), not a video; a job reads AVIF images, not HEIC (convert "
+                "it to JPEG, PNG, WebP or AVIF)")
         if scan.truncated:
             raise InvalidVideo("truncated", "the file is truncated: its header says it is longer")
         if scan.corrupt:
