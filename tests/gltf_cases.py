@@ -227,9 +227,9 @@ def draco_compressed(preserve_order: bool = False) -> bytes:
     points = np.asarray(dec.points, dtype=np.float32)
     accessors = w.doc.setdefault("accessors", [])
     first = len(accessors)
-    accessors += [
+    accessors += [  # bounds of the positions before quantisation, as encoders write them (gltf-transform)
         {"componentType": 5126, "type": "VEC3", "count": len(points),
-         "min": points.min(0).tolist(), "max": points.max(0).tolist()},
+         "min": v.min(0).tolist(), "max": v.max(0).tolist()},
         {"componentType": 5126, "type": "VEC2", "count": len(points)},
         {"componentType": 5125, "type": "SCALAR", "count": int(np.asarray(dec.faces).size)},
     ]

@@ -83,8 +83,12 @@ def decompress(
             data = np.asarray(by_id[uid])
             data = data.reshape(len(data), -1)
             _check_shape(acc, data.shape, type_sizes, f"{where} {semantic}")
-            acc["bufferView"] = add_view(_as(data, acc, component_dtypes, where), 34962)
+            typed = _as(data, acc, component_dtypes, where)
+            acc["bufferView"] = add_view(typed, 34962)
             acc.pop("byteOffset", None)
+            if semantic == "POSITION" or "min" in acc or "max" in acc:
+                # the bounds encoders declare are those before quantisation; the data is now the decoded values
+                acc["min"], acc["max"] = _bounds(typed)
         faces = getattr(decoded, "faces", None)
         if faces is not None and len(faces):
             flat = np.asarray(faces).reshape(-1)
@@ -160,6 +164,14 @@ def _check_shape(acc: dict[str, Any], shape: tuple[int, ...], type_sizes: dict[s
         raise InvalidMesh(
             "malformed", f"{where}: Draco decoded {shape[0]} x {shape[1]} values, the accessor declares "
             f"{acc.get('count')} x {ncomp}")
+
+
+def _bounds(typed: np.ndarray) -> tuple[list[float | int], list[float | int]]:
+    """Per-component min and max of (n, c) decoded values, as JSON numbers of their own type."""
+    if typed.shape[0] == 0:
+        return [0] * typed.shape[1], [0] * typed.shape[1]
+    cast = float if typed.dtype.kind == "f" else int
+    return [cast(x) for x in typed.min(0)], [cast(x) for x in typed.max(0)]
 
 
 def _as(data: np.ndarray, acc: dict[str, Any], component_dtypes: dict[int, np.dtype], where: str) -> np.ndarray:
