@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from worker.errors import InvalidMesh, MeshTooLarge
-from worker.gltf_ext import drop_from, drop_from_lists
+from worker.gltf_common import COMPONENT_DTYPES, TYPE_SIZES, drop_from, drop_from_lists
 
 EXTENSION = "KHR_draco_mesh_compression"
 
@@ -37,8 +37,6 @@ def decompress(
     doc_json: dict[str, Any],
     buffers: list[bytes],
     view_bytes: Callable[[Any], bytes | memoryview],
-    component_dtypes: dict[int, np.dtype],
-    type_sizes: dict[str, int],
     max_vertices: int | None = None,
 ) -> int:
     """Decode every Draco primitive of ``doc_json`` in place (a new buffer is appended to ``buffers``).
@@ -82,8 +80,8 @@ def decompress(
                 continue
             data = np.asarray(by_id[uid])
             data = data.reshape(len(data), -1)
-            _check_shape(acc, data.shape, type_sizes, f"{where} {semantic}")
-            typed = _as(data, acc, component_dtypes, where)
+            _check_shape(acc, data.shape, f"{where} {semantic}")
+            typed = _as(data, acc, where)
             acc["bufferView"] = add_view(typed, 34962)
             acc.pop("byteOffset", None)
             if semantic == "POSITION" or "min" in acc or "max" in acc:
@@ -99,7 +97,7 @@ def decompress(
                         raise InvalidMesh(
                             "malformed", f"{where}: Draco decoded {flat.size} indices, the accessor declares "
                             f"{acc.get('count')}")
-                    acc["bufferView"] = add_view(_as(flat[:, None], acc, component_dtypes, where), 34963)
+                    acc["bufferView"] = add_view(_as(flat[:, None], acc, where), 34963)
                     acc.pop("byteOffset", None)
             else:
                 doc_json.setdefault("accessors", []).append(
@@ -158,8 +156,8 @@ def _decode(data: bytes, where: str) -> Any:
         raise InvalidMesh("draco_decode_failed", f"{where}: the Draco data cannot be decoded ({exc})") from None
 
 
-def _check_shape(acc: dict[str, Any], shape: tuple[int, ...], type_sizes: dict[str, int], where: str) -> None:
-    ncomp = type_sizes.get(acc.get("type"), -1)
+def _check_shape(acc: dict[str, Any], shape: tuple[int, ...], where: str) -> None:
+    ncomp = TYPE_SIZES.get(acc.get("type"), -1)
     if shape[1] != ncomp or int(acc.get("count", -1)) != shape[0]:
         raise InvalidMesh(
             "malformed", f"{where}: Draco decoded {shape[0]} x {shape[1]} values, the accessor declares "
@@ -174,8 +172,8 @@ def _bounds(typed: np.ndarray) -> tuple[list[float | int], list[float | int]]:
     return [cast(x) for x in typed.min(0)], [cast(x) for x in typed.max(0)]
 
 
-def _as(data: np.ndarray, acc: dict[str, Any], component_dtypes: dict[int, np.dtype], where: str) -> np.ndarray:
-    dtype = component_dtypes.get(acc.get("componentType"))
+def _as(data: np.ndarray, acc: dict[str, Any], where: str) -> np.ndarray:
+    dtype = COMPONENT_DTYPES.get(acc.get("componentType"))
     if dtype is None:
         raise InvalidMesh("malformed", f"{where}: accessor has an invalid componentType")
     if dtype.kind != "f" and data.dtype.kind == "f":

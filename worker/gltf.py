@@ -24,21 +24,13 @@ import numpy as np
 
 from worker import draco, meshopt
 from worker.errors import InvalidMesh, MeshTooLarge
+from worker.gltf_common import COMPONENT_DTYPES, TYPE_SIZES
 from worker.gltf_schema import check_structure
 
 GLB_MAGIC = b"glTF"
 CHUNK_JSON = 0x4E4F534A
 CHUNK_BIN = 0x004E4942
 
-COMPONENT_DTYPES: dict[int, np.dtype] = {
-    5120: np.dtype("<i1"),
-    5121: np.dtype("<u1"),
-    5122: np.dtype("<i2"),
-    5123: np.dtype("<u2"),
-    5125: np.dtype("<u4"),
-    5126: np.dtype("<f4"),
-}
-TYPE_SIZES = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 #: Divisors of normalized integer accessors (glTF 2.0 §3.11).
 NORMALIZE_DIV = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
 #: Extensions of appearance only (textures, materials, lights): the geometry we read does not depend on
@@ -115,8 +107,9 @@ def sniff_gltf(data: bytes) -> str | None:
 def parse_gltf(data: bytes, *, max_json_bytes: int = 64 << 20, max_vertices: int | None = None) -> GltfDocument:
     """Parse GLB or .gltf bytes; every chunk length and buffer size is checked against the data.
 
-    Draco-compressed primitives are decoded here (:func:`worker.draco.decompress`), so the document
-    returned is uncompressed; ``max_vertices`` bounds the vertices they declare before decoding."""
+    Compressed data is decoded here, meshopt buffer views (:func:`worker.meshopt.decompress`) first, then
+    Draco primitives (:func:`worker.draco.decompress`), so the document returned is uncompressed;
+    ``max_vertices`` bounds the vertices the Draco primitives declare before decoding."""
     kind = sniff_gltf(data)
     if kind is None:
         raise InvalidMesh("not_gltf", "the file is neither a GLB nor a glTF JSON document")
@@ -129,15 +122,15 @@ def parse_gltf(data: bytes, *, max_json_bytes: int = 64 << 20, max_vertices: int
         bin_chunk = None
     _check_asset(doc_json)
     check_structure(doc_json)
-    placeholders = meshopt.fallback_buffers(doc_json) if meshopt.uses_meshopt(doc_json) else set()
+    uses_meshopt = meshopt.uses_meshopt(doc_json)
+    placeholders = meshopt.fallback_buffers(doc_json) if uses_meshopt else set()
     buffers = _resolve_buffers(doc_json, bin_chunk, is_glb=kind == "glb", placeholders=placeholders)
     _check_images(doc_json)
     doc = GltfDocument(json=doc_json, buffers=buffers, is_glb=kind == "glb", file_size=len(data))
-    if placeholders or meshopt.uses_meshopt(doc_json):  # buffer views first: Draco data may sit in one
+    if uses_meshopt:  # buffer views first: Draco data may sit in one
         meshopt.decompress(doc_json, buffers, MAX_DECODED_BYTES)
     if draco.uses_draco(doc_json):
-        draco.decompress(doc_json, buffers, lambda i: _buffer_view(doc, i)[0], COMPONENT_DTYPES, TYPE_SIZES,
-                         max_vertices=max_vertices)
+        draco.decompress(doc_json, buffers, lambda i: _buffer_view(doc, i)[0], max_vertices=max_vertices)
     return doc
 
 

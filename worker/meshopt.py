@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from worker.errors import InvalidMesh
-from worker.gltf_ext import drop_from, drop_from_lists
+from worker.errors import InvalidMesh, MeshTooLarge
+from worker.gltf_common import drop_from, drop_from_lists
 
 EXTENSION = "EXT_meshopt_compression"
 _MODES = {"ATTRIBUTES", "TRIANGLES", "INDICES"}
@@ -63,8 +63,6 @@ def decompress(doc_json: dict[str, Any], buffers: list[bytes], max_bytes: int) -
         total += spec["byteStride"] * spec["count"]
         specs.append(spec)
     if total > max_bytes:
-        from worker.errors import MeshTooLarge
-
         raise MeshTooLarge("file_too_large", f"the meshopt data decodes to {total} bytes (limit {max_bytes})")
     out = bytearray()
     new_buffer = len(buffers)
@@ -117,50 +115,29 @@ def _spec(ext: Any, i: int, n_buffers: int) -> dict[str, Any]:
     return spec
 
 
-def decode_view(data: np.ndarray, count: int, stride: int, mode: str, filt: str, where: str) -> np.ndarray:
-    """The decoded bytes (count · stride, uint8) of one compressed buffer view."""
-    if mode == "ATTRIBUTES":
-        out, err = _decode_vertex(data, count, stride)
-    elif mode == "TRIANGLES":
-        out32, err = _decode_triangles(data, count)
-        out = out32.astype("<u2" if stride == 2 else "<u4").view(np.uint8)
-    else:
-        out32, err = _decode_indices(data, count)
-        out = out32.astype("<u2" if stride == 2 else "<u4").view(np.uint8)
-    if err:
-        raise InvalidMesh("meshopt_decode_failed", f"{where}: the meshopt {mode.lower()} stream is malformed ({err})")
-    if filt != "NONE":
-        out = _FILTER_FUNCS[filt](out, count, stride)
-    return np.ascontiguousarray(out)
-
-
-# ---------------------------------------------------------------------- stream decoders (Appendix A)
+#: what the error codes of the stream kernels (worker/meshopt_kernels.py, Appendix A) mean
 _VERTEX_ERRORS = {1: "bad header", 2: "the stream ends inside a block", 3: "bytes left before the tail"}
 _INDEX_ERRORS = {1: "bad header or too short", 2: "the data runs out", 3: "bytes left over", 4: "bad lookup table"}
 
 
-def _decode_vertex(data: np.ndarray, count: int, stride: int) -> tuple[np.ndarray, str]:
+def decode_view(data: np.ndarray, count: int, stride: int, mode: str, filt: str, where: str) -> np.ndarray:
+    """The decoded bytes (count · stride, uint8) of one compressed buffer view."""
     from worker import meshopt_kernels as kernels  # numba, imported when a compressed file arrives
 
-    out = np.zeros(count * stride, np.uint8)
-    code = kernels.vertex(data, count, stride, out)
-    return out, "" if code == 0 else _VERTEX_ERRORS.get(code, f"error {code}")
-
-
-def _decode_triangles(data: np.ndarray, count: int) -> tuple[np.ndarray, str]:
-    from worker import meshopt_kernels as kernels
-
-    out = np.zeros(count, np.uint32)
-    code = kernels.triangles(data, count, out)
-    return out, "" if code == 0 else _INDEX_ERRORS.get(code, f"error {code}")
-
-
-def _decode_indices(data: np.ndarray, count: int) -> tuple[np.ndarray, str]:
-    from worker import meshopt_kernels as kernels
-
-    out = np.zeros(count, np.uint32)
-    code = kernels.indices(data, count, out)
-    return out, "" if code == 0 else _INDEX_ERRORS.get(code, f"error {code}")
+    if mode == "ATTRIBUTES":
+        out = np.zeros(count * stride, np.uint8)
+        code, errors = kernels.vertex(data, count, stride, out), _VERTEX_ERRORS
+    else:
+        indices = np.zeros(count, np.uint32)
+        kernel = kernels.triangles if mode == "TRIANGLES" else kernels.indices
+        code, errors = kernel(data, count, indices), _INDEX_ERRORS
+        out = indices.astype("<u2" if stride == 2 else "<u4").view(np.uint8)
+    if code:
+        why = errors.get(code, f"error {code}")
+        raise InvalidMesh("meshopt_decode_failed", f"{where}: the meshopt {mode.lower()} stream is malformed ({why})")
+    if filt != "NONE":
+        out = _FILTER_FUNCS[filt](out, count, stride)
+    return np.ascontiguousarray(out)
 
 
 # ---------------------------------------------------------------------- filters (Appendix B)

@@ -274,7 +274,7 @@ def convert_frame(
     """RGB uint8 [H,W,3] and alpha uint8 [H,W] (or None) at ``size`` (area-averaged when smaller), turned
     to the display ``orientation`` (``size`` is the displayed size)."""
     orientation = orientation or Orientation()
-    coded = orientation.coded_size(*size)
+    coded = orientation.display_size(*size)  # the coded size of the displayed ``size``
     alpha = has_alpha_format(frame.format)
     kw: dict[str, object] = {"format": "rgba" if alpha else "rgb24"}
     if (frame.width, frame.height) != coded:

@@ -4,7 +4,7 @@ Phones record portrait video as landscape pixels plus a display matrix (the MP4 
 FFmpeg's ``DISPLAYMATRIX`` side data) that players apply; FFmpeg's command-line tool applies it by
 default (autorotate), but frames decoded through PyAV come unrotated. Segmenting them as they are
 would hand the model a subject lying on its side, so every decoded frame is turned to its display
-orientation first (:func:`to_display`).
+orientation first (:meth:`Orientation.apply`).
 
 The matrix's 2×2 part (16.16 fixed point) is matched against the eight quarter-turn / mirror
 layouts FFmpeg builds (``av_display_rotation_set`` with θ counter-clockwise, then
@@ -42,12 +42,9 @@ class Orientation:
         return self.turns % 2 == 1
 
     def display_size(self, width: int, height: int) -> tuple[int, int]:
-        """(width, height) as displayed, from the coded size."""
+        """(width, height) as displayed, from the coded size; also the coded size from the displayed one
+        (a quarter turn swaps both ways)."""
         return (height, width) if self.swaps_sides else (width, height)
-
-    def coded_size(self, width: int, height: int) -> tuple[int, int]:
-        """(width, height) as coded, from the displayed size."""
-        return self.display_size(width, height)  # a quarter turn swaps both ways
 
     def apply(self, img: np.ndarray) -> np.ndarray:
         """An [H, W, ...] array (coded) as displayed."""
