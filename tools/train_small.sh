@@ -4,10 +4,11 @@
 # Every step resumes: re-running after an interruption continues from the run directory's caches and
 # last checkpoints (runs/ is git-ignored). The stages stop at step counts, not at wall times, so the recipe
 # is the same on every machine: the VAE stops at step 4,096 of a 4,500-step cosine (where the bundle's VAE
-# stopped, session 3), the DiT runs 3,200 steps, then a second stage of 2,400 (session 10). The *_MIN caps
+# stopped, session 3), the DiT runs 3,200 steps, then a second stage of 1,200 (session 23; session 10's bundle
+# had 2,400, which put the recipe at about 3.3 h, over issue 5's 3 h). The *_MIN caps
 # are safety nets well above the measured times; a stage cut by its cap is reported, and its weights are
 # not the bundle's recipe. Issue 5's budget is <= 3 h of wall time on 2 CPU cores; the times measured per
-# stage are in model/weights/README.md (session 21), and RUN/make_train_times.log records each stage's
+# stage are in model/weights/README.md (sessions 21 and 23), and RUN/make_train_times.log records each stage's
 # start and end. An optional third stage (session 18, a real-heavy data mix; off by default, so the default
 # run reproduces the bundle) adds about 32 min: 3 min of data and 900 DiT steps.
 #
@@ -36,7 +37,7 @@ VAE_MIN=${VAE_MIN:-120}       # wall-time cap of the VAE stage (minutes; a safet
 DIT_STEPS=${DIT_STEPS:-3200}
 DIT_LR=${DIT_LR:-5e-4}
 DIT_MIN=${DIT_MIN:-180}
-DIT2_STEPS=${DIT2_STEPS:-2400} # a second DiT stage, a warm restart from stage 1 (session 10); 0: none
+DIT2_STEPS=${DIT2_STEPS:-1200} # a second DiT stage, a warm restart from stage 1 (sessions 10, 23); 0: none
 DIT2_LR=${DIT2_LR:-3e-4}
 DIT2_MIN=${DIT2_MIN:-150}
 TIME_POWER=${TIME_POWER:-2}    # DiT flow times u = U(0,1)^p: more steps near the noise end (session 5)
