@@ -9,6 +9,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -270,8 +271,6 @@ def webp_texture_required() -> bytes:
 
 def _fixture(name: str):
     """A committed file of tests/data as a builder (the meshopt fixtures are written by reference encoders)."""
-    from pathlib import Path
-
     path = Path(__file__).resolve().parent / "data" / name
     return lambda: path.read_bytes()
 

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from worker.errors import InvalidMesh, MeshTooLarge
-from worker.gltf_common import COMPONENT_DTYPES, TYPE_SIZES, drop_from, drop_from_lists
+from worker.gltf_common import COMPONENT_DTYPES, TYPE_SIZES, accessor_bounds, drop_from, drop_from_lists
 
 EXTENSION = "KHR_draco_mesh_compression"
 
@@ -86,7 +86,7 @@ def decompress(
             acc.pop("byteOffset", None)
             if semantic == "POSITION" or "min" in acc or "max" in acc:
                 # the bounds encoders declare are those before quantisation; the data is now the decoded values
-                acc["min"], acc["max"] = _bounds(typed)
+                acc["min"], acc["max"] = accessor_bounds(typed)
         faces = getattr(decoded, "faces", None)
         if faces is not None and len(faces):
             flat = np.asarray(faces).reshape(-1)
@@ -162,14 +162,6 @@ def _check_shape(acc: dict[str, Any], shape: tuple[int, ...], where: str) -> Non
         raise InvalidMesh(
             "malformed", f"{where}: Draco decoded {shape[0]} x {shape[1]} values, the accessor declares "
             f"{acc.get('count')} x {ncomp}")
-
-
-def _bounds(typed: np.ndarray) -> tuple[list[float | int], list[float | int]]:
-    """Per-component min and max of (n, c) decoded values, as JSON numbers of their own type."""
-    if typed.shape[0] == 0:
-        return [0] * typed.shape[1], [0] * typed.shape[1]
-    cast = float if typed.dtype.kind == "f" else int
-    return [cast(x) for x in typed.min(0)], [cast(x) for x in typed.max(0)]
 
 
 def _as(data: np.ndarray, acc: dict[str, Any], where: str) -> np.ndarray:

@@ -24,7 +24,7 @@ import numpy as np
 
 from worker import draco, meshopt
 from worker.errors import InvalidMesh, MeshTooLarge
-from worker.gltf_common import COMPONENT_DTYPES, TYPE_SIZES
+from worker.gltf_common import COMPONENT_DTYPES, TYPE_SIZES, accessor_bounds
 from worker.gltf_schema import check_structure
 
 GLB_MAGIC = b"glTF"
@@ -494,9 +494,7 @@ class BinaryBuilder:
         if normalized:
             acc["normalized"] = True
         if with_bounds:
-            flat = arr.reshape(arr.shape[0], -1)
-            acc["min"] = [_json_number(v, ctype) for v in flat.min(axis=0)]
-            acc["max"] = [_json_number(v, ctype) for v in flat.max(axis=0)]
+            acc["min"], acc["max"] = accessor_bounds(rows)
         self.doc["accessors"].append(acc)
         return len(self.doc["accessors"]) - 1
 
@@ -532,6 +530,3 @@ def write_glb_file(path: str | Path, doc_json: dict[str, Any], builder: BinaryBu
             f.write(b"\x00" * pad)
     return total
 
-
-def _json_number(v: Any, ctype: int) -> float | int:
-    return float(v) if ctype == 5126 else int(v)

@@ -1,5 +1,6 @@
-"""What the glTF container reader (worker/gltf.py) shares with its decoders (worker/draco.py,
-worker/meshopt.py), which it imports: the accessor type tables, and removing an extension once decoded."""
+"""What the glTF container reader and writer (worker/gltf.py) share with its decoders (worker/draco.py,
+worker/meshopt.py), which it imports: the accessor type tables, accessor bounds, and removing an extension once
+decoded."""
 
 from __future__ import annotations
 
@@ -16,6 +17,15 @@ COMPONENT_DTYPES: dict[int, np.dtype] = {
     5126: np.dtype("<f4"),
 }
 TYPE_SIZES = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+
+
+def accessor_bounds(rows: np.ndarray) -> tuple[list[float | int], list[float | int]]:
+    """An accessor's ``min`` and ``max`` from its (count, components) values, as JSON numbers of the values'
+    own kind (floats for FLOAT data, integers otherwise); zeros for an empty accessor."""
+    if rows.shape[0] == 0:
+        return [0] * rows.shape[1], [0] * rows.shape[1]
+    cast = float if rows.dtype.kind == "f" else int
+    return [cast(x) for x in rows.min(axis=0)], [cast(x) for x in rows.max(axis=0)]
 
 
 def drop_from(obj: dict[str, Any], name: str) -> None:
