@@ -10,7 +10,9 @@ latter (engine clips of real train-assets), report on the former.
     .venv/bin/python bench/refine_sweep.py data/engine24 --image --video-camera --mode full --seeds 3
     .venv/bin/python bench/refine_sweep.py data/engine24 --image --video-camera --mode full --restarts 3 --articulate
 
-Prints one line per clip and the mean: EucD, EucD of frame 1, silhouette IoU, edge distortion, seconds.
+Prints one line per clip and the mean: EucD, EucD of frame 1, silhouette IoU, edge distortion, jitter (the
+result's mean per-vertex acceleration over the ground truth's: 1 moves as smoothly as the clip, video only),
+seconds.
 ``--seeds N`` refines each clip with the surface samples of seeds 0 … N−1 and prints the means over
 seeds, the IoU's range, and the mean of each clip's best IoU (what ``restarts`` would keep): from a far
 pose the seed moves a clip's IoU by more than most setting changes (docs/windows.md, session 11), so
@@ -66,6 +68,12 @@ def eucd(pred: np.ndarray, gt: np.ndarray, rest: np.ndarray) -> tuple[float, flo
     return float(per.mean()), float(per[0])
 
 
+def acceleration(seq: np.ndarray) -> float:
+    """Mean per-vertex |x_(t+1) - 2 x_t + x_(t-1)| of ``seq`` (T, N, 3) (0 for fewer than 3 frames)."""
+    x = np.asarray(seq, np.float64)
+    return float(np.linalg.norm(x[2:] - 2 * x[1:-1] + x[:-2], axis=-1).mean()) if len(x) > 2 else 0.0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("clips", type=Path)
@@ -116,18 +124,20 @@ def main() -> None:
             secs = time.perf_counter() - t0
             iou = float(silhouette_iou(render_framed_silhouettes(frames, wf, S).masks, masks).mean())
             e, e1 = eucd(frames[:, inv], seq, rest)
-            per_seed.append((e_static, e, e1, iou, edge_distortion(frames, wv, wf), secs))
+            acc_gt = acceleration(seq)
+            jitter = acceleration(frames[:, inv]) / acc_gt if acc_gt > 0 else float("nan")
+            per_seed.append((e_static, e, e1, iou, edge_distortion(frames, wv, wf), secs, jitter))
         ps = np.array(per_seed)
         rows.append(ps.mean(axis=0))
         best.append(ps[:, 3].max())
         spread = f" ({ps[:, 3].min():.3f}-{ps[:, 3].max():.3f})" if a.seeds > 1 else ""
         m = rows[-1]
         print(f"{name[:28]:28s} static {m[0]:.3f}  EucD {m[1]:.3f}  frame1 {m[2]:.3f}  IoU {m[3]:.3f}{spread}  "
-              f"edge {m[4]:.3f}  {m[5]:.1f} s", flush=True)
+              f"edge {m[4]:.3f}  jitter {m[6]:.2f}  {m[5]:.1f} s", flush=True)
     m = np.mean(rows, axis=0)
     extra = f"  best-of-{a.seeds} IoU {np.mean(best):.3f}" if a.seeds > 1 else ""
     print(f"{'MEAN ' + a.mode + ' ' + str(over):28s} static {m[0]:.3f}  EucD {m[1]:.3f}  frame1 {m[2]:.3f}  "
-          f"IoU {m[3]:.3f}  edge {m[4]:.3f}  {m[5]:.1f} s{extra}")
+          f"IoU {m[3]:.3f}  edge {m[4]:.3f}  jitter {m[6]:.2f}  {m[5]:.1f} s{extra}")
 
 
 if __name__ == "__main__":

@@ -66,7 +66,15 @@ class RefineSettings:
     w_edge: float = 60.0
     w_arap: float = 10.0
     w_acc: float = 5.0
+    # Acceleration of the deformed surface points. ``w_acc`` sees the node positions only, so node rotations
+    # were free to change from frame to frame. On 16 engine clips (static start, `fast`): weight 0 / 10 / 30 /
+    # 100 gave IoU 0.813 / 0.820 / 0.800 / 0.768, EucD 0.157 / 0.156 / 0.157 / 0.157, acceleration 2.44 /
+    # 1.84 / 1.10 / 0.95 × the clips' own; `full` on 6 of them: IoU 0.940 with 0, 0.931 with 10 (docs/refine.md).
+    w_acc_points: float = 0.0
     w_depth: float = 0.5
+    # Frames pinned to given positions (``refine_sequence(anchor=...)``: a chained window's shared frames, which
+    # the previous window has already animated), per frame times that frame's anchor weight in [0, 1].
+    w_anchor: float = 100.0
     cover_tol_px: float = 0.75  # uncovered pixels closer than this to a sample cost nothing
     cover_every: int = 4  # iterations between coverage renders (nearest-sample assignments are kept)
     edge_subset: int = 400  # random mesh edges in the edge-length term
@@ -96,7 +104,8 @@ def after_search(cfg: RefineSettings) -> RefineSettings:
 
 
 MODES: dict[str, RefineSettings] = {
-    "fast": RefineSettings(nodes=64, samples=1000, iters_global=30, iters=90, coarse=((16, 60),), cover_every=6),
+    "fast": RefineSettings(nodes=64, samples=1000, iters_global=30, iters=90, coarse=((16, 60),), cover_every=6,
+                           w_acc_points=3.0),
     "full": RefineSettings(nodes=128, samples=2000, edge_subset=1000, iters_global=50, iters=200,
                            coarse=((16, 100), (48, 100))),
 }
@@ -231,7 +240,7 @@ class _Problem:
     """
 
     def __init__(self, cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: _Masks,
-                 cfg: RefineSettings, seed: int) -> None:
+                 cfg: RefineSettings, seed: int, anchor: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         self.centre = cond.mean(axis=0)
         self.scale = float(np.abs(cond - self.centre).max()) or 1.0
         c = (cond - self.centre) / self.scale
@@ -266,6 +275,12 @@ class _Problem:
         self.l_mean = float(l0.mean()) if l0.size else 1.0
         spacing = np.linalg.norm(c[self.node_idx][:, None] - c[self.node_idx][self.nbr], axis=-1)
         self.node_spacing = float(spacing.mean()) if spacing.size else 1.0
+        self.anchor = None  # (A, P, 3) anchor positions of the optimisation points, (A,) weights
+        if anchor is not None:
+            xa = (np.asarray(anchor[0], dtype=np.float64) - self.centre) / self.scale  # (A, N, 3)
+            ap = np.concatenate([np.einsum("mb,tmbc->tmc", bary, xa[:, sf]), xa[:, verts]], axis=1)
+            self.anchor = (torch.as_tensor(ap, dtype=torch.float32),
+                           torch.as_tensor(np.asarray(anchor[1], dtype=np.float64), dtype=torch.float32))
         self.x0 = torch.as_tensor(x0, dtype=torch.float32)
         self.g0 = self.x0[:, torch.as_tensor(self.node_idx)]  # (T, K, 3) node positions of the start
         self.c0 = self.x0.mean(dim=1)  # (T, 3) centroid of each start frame
@@ -381,6 +396,7 @@ def refine_sequence(
     *,
     seed: int = 0,
     progress: Any = None,
+    anchor: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> RefineResult:
     """Refine ``init`` (T, N, 3), an animation of ``cond`` (N, 3) with ``faces`` (F, 3), so its silhouettes
     seen by the camera of DESIGN.md §3 match ``masks`` (T, S, S), the video's framed silhouettes.
@@ -389,6 +405,8 @@ def refine_sequence(
     (fewer nodes, each pass from the previous one's result, the rigid stage in the first only), then the
     mode's own node count. Deterministic for a given ``seed`` (surface samples) and thread count.
     ``progress(fraction)`` is called now and then, rising across the passes.
+    ``anchor``: ``(frames (A, N, 3), weights (A,))``: the first A frames are pulled towards ``frames`` with
+    ``w_anchor`` times each frame's weight (every point of the surface, as the silhouette terms see it).
     """
     cfg = MODES[mode] if isinstance(mode, str) else mode
     t_start = time.perf_counter()
@@ -397,6 +415,9 @@ def refine_sequence(
     masks = np.asarray(masks, dtype=np.float32)
     if init.ndim != 3 or init.shape[1:] != cond.shape or masks.ndim != 3 or masks.shape[0] != init.shape[0]:
         raise ValueError(f"shapes: cond {cond.shape}, init {init.shape}, masks {masks.shape}")
+    if anchor is not None and (anchor[0].shape[1:] != cond.shape or anchor[0].shape[0] > init.shape[0]
+                               or np.shape(anchor[1]) != anchor[0].shape[:1]):
+        raise ValueError(f"anchor: frames {anchor[0].shape}, weights {np.shape(anchor[1])}, init {init.shape}")
     levels = [replace(cfg, nodes=k, iters=n, coarse=(), iters_global=cfg.iters_global if i == 0 else 0)
               for i, (k, n) in enumerate(cfg.coarse)]
     levels.append(replace(cfg, coarse=(), iters_global=0 if levels else cfg.iters_global))
@@ -411,7 +432,7 @@ def refine_sequence(
                 progress((done + f * n) / sum(work))
 
         res = _refine_level(cond, faces, init if res is None else res.frames, targets,
-                            replace(lv, max_seconds=budget), seed, part, start_iou=first is None)
+                            replace(lv, max_seconds=budget), seed, part, start_iou=first is None, anchor=anchor)
         first = res.iou_start if first is None else first
         done += n
         iters += res.iterations
@@ -421,11 +442,12 @@ def refine_sequence(
 
 
 def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: _Masks, cfg: RefineSettings,
-                  seed: int, progress: Any, start_iou: bool = True) -> RefineResult:
+                  seed: int, progress: Any, start_iou: bool = True,
+                  anchor: tuple[np.ndarray, np.ndarray] | None = None) -> RefineResult:
     """One embedded-deformation pass of :func:`refine_sequence` with ``cfg.nodes`` control nodes
     (``start_iou=False``: the start's IoU is not rendered, ``iou_start`` is empty)."""
     t_start = time.perf_counter()
-    pb = _Problem(cond, faces, init, masks, cfg, seed)
+    pb = _Problem(cond, faces, init, masks, cfg, seed, anchor)
     p = _Params(pb.T, len(pb.node_idx))
     iou_start = _iou(pb.render(pb.x0.numpy()), pb.fg) if start_iou else np.zeros(0)
     nbr = torch.as_tensor(pb.nbr)
@@ -480,14 +502,22 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
         # Temporal smoothness and depth.
         acc = nodes[2:] - 2 * nodes[1:-1] + nodes[:-2]  # (T - 2, K, 3)
         l_acc = (acc ** 2).sum(-1).mean() / ns2 if acc.numel() else q.new_zeros(())
+        accp = xp[2:] - 2 * xp[1:-1] + xp[:-2]  # (T - 2, P, 3)
+        l_accp = (accp ** 2).sum(-1).mean() / ns2 if accp.numel() else q.new_zeros(())
         l_depth = ((nodes[..., 2] - pb.g0[..., 2]) ** 2).mean() / ns2
+        if pb.anchor is None:
+            l_anchor = q.new_zeros(())
+        else:
+            ap, aw = pb.anchor
+            l_anchor = (aw[:, None] * ((xp[:len(aw)] - ap) ** 2).sum(-1)).mean() / ns2
         loss = (cfg.w_out * l_out + cfg.w_cov * l_cov + cfg.w_edge * l_edge + cfg.w_arap * l_arap
-                + cfg.w_acc * l_acc + cfg.w_depth * l_depth)
+                + cfg.w_acc * l_acc + cfg.w_acc_points * l_accp + cfg.w_depth * l_depth + cfg.w_anchor * l_anchor)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         losses = {k: float(v.detach()) for k, v in (("total", loss), ("outside", l_out), ("coverage", l_cov),
-                  ("edge", l_edge), ("arap", l_arap), ("acc", l_acc), ("depth", l_depth))}
+                  ("edge", l_edge), ("arap", l_arap), ("acc", l_acc), ("acc_points", l_accp), ("depth", l_depth),
+                  ("anchor", l_anchor))}
         if progress is not None and it % 10 == 0:
             progress(it / total)
         if cfg.max_seconds is not None and time.perf_counter() - t_start > cfg.max_seconds:
@@ -529,6 +559,7 @@ def refine_for_job(
     restarts: int = 1,
     articulate: bool = False,
     progress: Any = None,
+    anchor: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> JobRefinement:
     """The pipeline's refinement step, in the model's frame.
 
@@ -550,8 +581,11 @@ def refine_for_job(
     one-restart run without the search) and polish rounds (search, refine) follow while they gain. The
     restarts and the polish refine with :func:`after_search` of ``mode`` (no coarsest pass, softer
     rigidity), the unsearched start with ``mode`` itself. The best pose seen on the way is kept.
+    ``anchor`` (video windows only): frames the first ones are pulled towards (:func:`refine_sequence`).
     """
     t0 = time.perf_counter()
+    if anchor is not None and articulate:
+        raise ValueError("anchor is for video windows; articulate for a single frame")
     iou_model = np.asarray(iou_fn(model_seq), dtype=np.float64)
     static = np.repeat(np.asarray(cond, dtype=np.float64)[None], model_seq.shape[0], axis=0)
     iou_static = np.asarray(iou_fn(static), dtype=np.float64)
@@ -600,7 +634,7 @@ def refine_for_job(
     cfg = MODES[mode] if isinstance(mode, str) else mode
     searched = after_search(cfg) if articulate else cfg
     for k in range(n):
-        r = refine_sequence(rest, faces, init, masks, searched, seed=seed + k, progress=part_of(k))
+        r = refine_sequence(rest, faces, init, masks, searched, seed=seed + k, progress=part_of(k), anchor=anchor)
         iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
         restart_iou.append(round(float(iou_r.mean()), 4))
         iterations += r.iterations

@@ -131,6 +131,30 @@ def test_the_clip_rotation_is_off_unless_asked(scene) -> None:
     assert free.iou_end.mean() > default.iou_end.mean() + 0.1, (free.iou_end.mean(), default.iou_end.mean())
 
 
+def test_anchored_frames_stay_where_they_are_pinned(scene) -> None:
+    """A chained window's shared frames are pinned to the previous window's (``anchor``): those frames stay
+    near the given positions while the free frames still move onto their silhouettes; without the anchor the
+    same frames move away. Bad anchors are refused."""
+    cond, faces, seq, masks = scene["cond"], scene["faces"], scene["seq"], scene["masks"]
+    static = np.repeat(cond[None], T, axis=0)
+    pinned = seq[:4] + [0.0, 0.2, 0.0]  # the previous window's frames: off the masks by a fifth of the bar
+    w = np.array([1.0, 1.0, 0.5, 0.0])
+    free = refine_sequence(cond, faces, static, masks, QUICK, seed=0)
+    held = refine_sequence(cond, faces, static, masks, QUICK, seed=0, anchor=(pinned, w))
+
+    def off(x: np.ndarray) -> np.ndarray:  # mean distance per frame to the pinned positions
+        return np.linalg.norm(x[:4] - pinned, axis=-1).mean(axis=-1)
+
+    assert np.all(off(held.frames)[:2] < 0.05), off(held.frames)
+    assert np.all(off(free.frames)[:2] > 0.1), off(free.frames)
+    assert _iou(held.frames, faces, masks)[6:].mean() > 0.9  # the frames after them are not held
+    assert held.losses["anchor"] > 0.0 and free.losses["anchor"] == 0.0
+    with pytest.raises(ValueError):
+        refine_sequence(cond, faces, static, masks, QUICK, anchor=(pinned, w[:3]))
+    with pytest.raises(ValueError):
+        refine_sequence(cond, faces, static[:3], masks[:3], QUICK, anchor=(pinned, w))
+
+
 def test_job_step_keeps_the_better_start_and_falls_back(scene) -> None:
     cond, faces, seq, masks = scene["cond"], scene["faces"], scene["seq"], scene["masks"]
     static = np.repeat(cond[None], T, axis=0)
