@@ -19,7 +19,14 @@ windows): forced to zero, the per-window silhouette IoU fell 0.17 → 0.03 by wi
 grew window after window (mean speed 0.08 → 0.29 per frame); applied, IoU stayed at 0.13-0.21, as one
 window from the user's mesh gives (0.17), and every seam stayed within 2× the windows' own speed.
 
-With ``refine`` on, each window is refined against its own silhouettes before it is blended.
+With ``refine`` on, each window is refined against its own silhouettes before it is blended. A continuation
+window is refined from its model frames already translated onto and cross-faded into the previous window's
+shared frames, and the refinement holds each shared frame near the previous window's with that frame's
+cross-fade weight (``worker.windows.blend_into``, ``RefineSettings.w_anchor``). Refined on their own, two
+windows fit their silhouettes in different ways and the cross-fade between them jumped: on the robot clip
+looped to 10 s (`fast`, 4 steps), seam ratios 2.98 / 6.15 / 5.98 / 0.77 / 0.38 of the windows' speed, and the
+stitcher moved windows by up to 0.9 of the mesh's size. Anchored: 2.28 / 4.11 / 5.71 / 2.28 / 1.23, shifts at most
+0.09; what is left is the refined motion's own jumps (2.3-3.6 inside the windows; docs/windows.md, session 24).
 
 Memory stays flat in the number of windows: the video is decoded once, window by window
 (:func:`worker.video.stream.iter_windows`), and a window's frames, masks and model tensors are
@@ -125,8 +132,9 @@ def animate_chained(
         if on_window is not None:
             on_window(w.index + 1, L)
         cond = None if w.index == 0 else np.asarray(stitch.seq[w.start], dtype=np.float64)  # type: ignore[union-attr]
+        shared = None if w.index == 0 else np.asarray(stitch.seq[w.start : w.start + w.overlap])  # type: ignore[union-attr]
         win = run_window(clock, runner, cfg, mesh, clip, params, subject=subject, cond=cond, part=part,
-                         segmentation=pin)
+                         segmentation=pin, anchor=shared)
         runner, subject = win.runner, win.subject
         for k, v in win.model_out.timings.items():
             model_timings[f"model.{k}"] = round(model_timings.get(f"model.{k}", 0.0) + v, 4)

@@ -223,6 +223,7 @@ def run_window(
     part: float = 1.0,
     segmentation: tuple[str, tuple[int, int, int] | None] | None = None,
     rectify: bool = True,
+    anchor: np.ndarray | None = None,
 ) -> WindowOutput:
     """Animate ``mesh`` over the frames of ``clip`` from the pose ``cond`` (M, 3) in the model's frame
     (default: the mesh itself, whose pose the model rectifies).
@@ -232,6 +233,10 @@ def run_window(
     Stages segment, frame, model and refine are timed on ``clock`` with the share ``part``.
     ``rectify=False`` uses the model's trajectories from ``cond`` with the jump offset forced to zero
     (a chained window whose condition pose already is its first frame), refined as usual.
+    ``anchor`` (o, M, 3): a chained window's shared frames as the previous window left them. With refinement
+    on, the model's frames are first translated onto them and cross-faded into them over the shared frames
+    (:func:`worker.windows.blend_into`), and the refinement keeps each shared frame near them with the
+    previous window's cross-fade weight, so two windows refined on their own silhouettes still meet.
     """
     from model.silhouette import frame
     from worker.video import segment
@@ -263,8 +268,13 @@ def run_window(
         seq = model_out.frames[keep] if rectify else seq_nj
 
     with clock.stage("refine", part) as refine_progress:
+        pin = None
+        if anchor is not None and params.refine != "off":
+            from worker.windows import blend_into
+
+            seq, pin = blend_into(anchor, seq)
         seq, refine_report = run_refine(params, cond, subject.faces, seq, framed.masks[keep], S, refine_progress,
-                                        rest=subject.vertices)
+                                        rest=subject.vertices, anchor=pin)
     return WindowOutput(seq=seq, seq_no_jump=seq_nj, framed=framed, seg=seg, model_out=model_out, keep=keep,
                         runner=runner, subject=subject, refine=refine_report, warnings=warnings)
 
@@ -281,21 +291,21 @@ def run_model(runner: Any, cfg: Any, params: AnimateParams, cond: np.ndarray, fa
 
 def run_refine(params: AnimateParams, cond: np.ndarray, faces: np.ndarray, seq: np.ndarray, masks: np.ndarray,
                size: int, progress: Callable[[float], None] | None = None, *,
-               rest: np.ndarray | None = None, restarts: int = 1,
-               articulate: bool = False) -> tuple[np.ndarray, dict[str, Any] | None]:
+               rest: np.ndarray | None = None, restarts: int = 1, articulate: bool = False,
+               anchor: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, dict[str, Any] | None]:
     """The refine stage (``params.refine``): ``seq`` (T, M, 3) pulled onto the framed ``masks`` (T, S, S)
     -> (the sequence to export, ``report.refine`` or None when off). The model's ``seq`` comes back
     unchanged when refinement is off or did not raise the IoU. ``rest``: the shape rigidity keeps
     (default ``cond``; a chained window passes the user's mesh). ``restarts``: refinement runs with that
     many sample seeds and keeps the best fit; ``articulate``: a part search first (one frame only; both
-    :func:`worker.refine.refine_for_job`)."""
+    :func:`worker.refine.refine_for_job`); ``anchor``: (frames, weights) the first frames are held near."""
     if params.refine == "off":
         return seq, None
     from worker.refine import refine_for_job
 
     rf = refine_for_job(cond, faces, seq, masks, lambda q: _silhouette_iou(q, faces, masks, size),
                         params.refine, params.refine_start, rest=rest, seed=params.seed, restarts=restarts,
-                        articulate=articulate, progress=progress)
+                        articulate=articulate, progress=progress, anchor=anchor)
     return (seq if rf.frames is None else rf.frames), rf.report
 
 

@@ -24,7 +24,7 @@ import numpy as np
 
 _CHUNK = 64  # frames per chunk of the seam measurement
 
-__all__ = ["Stitcher", "Window", "crossfade_weights", "plan_windows", "seam_velocity", "window_count"]
+__all__ = ["Stitcher", "Window", "blend_into", "crossfade_weights", "plan_windows", "seam_velocity", "window_count"]
 
 
 @dataclass(frozen=True)
@@ -72,6 +72,27 @@ def crossfade_weights(overlap: int) -> np.ndarray:
     """
     j = np.arange(1, overlap + 1, dtype=np.float64)
     return 0.5 * (1.0 - np.cos(np.pi * j / (overlap + 1)))
+
+
+def blend_into(shared: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """The next window's ``frames`` (t, M, 3) made to start from ``shared`` (o, M, 3), the previous window's
+    frames on the o shared frames (o < t), before it is refined.
+
+    Returns ``(start, (shared, weights))``: ``start`` is ``frames`` translated so its shared frames' mean
+    position is ``shared``'s (as :meth:`Stitcher.add` aligns) and cross-faded from ``shared`` over the shared
+    frames, so it meets the previous window as the stitched result will; ``weights`` (o,) are the previous
+    window's share of each shared frame in that cross-fade (1 - :func:`crossfade_weights`), the anchor
+    weights of the refinement that follows.
+    """
+    shared = np.asarray(shared, dtype=np.float64)
+    o = shared.shape[0]
+    if not 0 < o < frames.shape[0] or shared.shape[1:] != frames.shape[1:]:
+        raise ValueError(f"shared {shared.shape} and frames {frames.shape}")
+    x = np.asarray(frames, dtype=np.float64)
+    x = x + (shared.mean(axis=(0, 1)) - x[:o].mean(axis=(0, 1)))
+    w = crossfade_weights(o)
+    x[:o] = (1.0 - w)[:, None, None] * shared + w[:, None, None] * x[:o]
+    return x, (shared, 1.0 - w)
 
 
 def _check(T: int, overlap: int) -> None:

@@ -194,3 +194,24 @@ def test_cli_long_video(ten_seconds, tmp_path) -> None:
     assert "over 120 frames" in result.output and "3 windows of 64 frames, overlap 16" in result.output
     report = json.loads((tmp_path / "cli" / "long_report.json").read_text())
     assert len(report["windows"]) == 3 and len(report["seams"]) == 2
+
+
+def test_refined_windows_meet_where_the_previous_one_left_off(bundled, ten_seconds, tmp_path) -> None:
+    """With refinement on, a continuation window is refined from frames cross-faded into the previous window's
+    shared frames and held near them (``RefineSettings.w_anchor``): the windows keep one placement of the
+    subject (the stitcher's alignment shift stays small; refined on their own they were placed up to 0.9 of
+    the mesh's size apart). The seam figures are printed: with refinement on they are the refined motion's
+    own (docs/windows.md, session 24)."""
+    res = animate(EXAMPLE / "mesh.glb", ten_seconds,
+                  AnimateParams(steps=2, preview=False, max_frames=112, refine="fast"), tmp_path / "r.glb",
+                  runner=bundled)
+    rep = res.report
+    assert [w["start_frame"] for w in rep["windows"]] == [0, 48] and len(rep["refine"]["per_window"]) == 2
+    assert all(r["used"] for r in rep["refine"]["per_window"])
+    second = rep["windows"][1]
+    print(f"\nrefined windows: shift {second['shift']}, seam {rep['seams'][0]['ratio']:.2f} "
+          f"(largest jump inside the windows {rep['seams'][0]['ratio_inside']:.2f}), "
+          f"IoU {[round(w['silhouette_iou']['mean'], 3) for w in rep['windows']]}")
+    assert second["shift"] <= 0.15, second
+    # The window's first shared frame is the previous window's, as pinned (weight ~1 there).
+    assert np.isfinite(res.frames).all() and rep["output"]["frames"] == 112

@@ -10,7 +10,15 @@ from tests.worker.media_cases import EXAMPLE, looped_video, ping_pong
 from worker.errors import InvalidParameters
 from worker.video import read_frames
 from worker.video.stream import count_frames, iter_windows
-from worker.windows import Stitcher, Window, crossfade_weights, plan_windows, seam_velocity, window_count
+from worker.windows import (
+    Stitcher,
+    Window,
+    blend_into,
+    crossfade_weights,
+    plan_windows,
+    seam_velocity,
+    window_count,
+)
 
 VIDEOS = ROOT / "tests" / "data" / "video"
 
@@ -91,6 +99,26 @@ def test_stitcher_aligns_a_window_placed_elsewhere() -> None:
         plain.add(w, part)
     np.testing.assert_allclose(aligned.seq, motion, atol=1e-5)
     assert np.abs(plain.seq - motion).max() > 0.5
+
+def test_blend_into_starts_a_window_where_the_previous_one_left_off() -> None:
+    """A refined chained window starts from its model frames translated onto the previous window's shared
+    frames and cross-faded into them; the anchor weights are the previous window's share of the fade."""
+    rng = np.random.default_rng(2)
+    shared = rng.normal(size=(4, 5, 3))
+    frames = rng.normal(size=(10, 5, 3)) + [3.0, -1.0, 0.5]  # placed elsewhere
+    start, (pinned, weights) = blend_into(shared, frames)
+    shift = shared.mean(axis=(0, 1)) - frames[:4].mean(axis=(0, 1))
+    w = crossfade_weights(4)[:, None, None]
+    np.testing.assert_allclose(start[4:], frames[4:] + shift)  # its own frames: only translated
+    np.testing.assert_allclose(start[:4], (1 - w) * shared + w * (frames[:4] + shift))
+    np.testing.assert_array_equal(pinned, shared)
+    np.testing.assert_allclose(weights, 1 - crossfade_weights(4))
+    assert weights[0] > 0.9 and weights[-1] < 0.1
+    with pytest.raises(ValueError):
+        blend_into(shared, frames[:4])  # no frame of its own left
+    with pytest.raises(ValueError):
+        blend_into(shared[:, :3], frames)
+
 
 # ---------------------------------------------------------------------- seam figures
 def _windows_of(seq_parts: list[np.ndarray], plan: list[Window]) -> np.ndarray:
