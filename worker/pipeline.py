@@ -268,13 +268,13 @@ def run_window(
         seq = model_out.frames[keep] if rectify else seq_nj
 
     with clock.stage("refine", part) as refine_progress:
-        pin = None
+        held = None
         if anchor is not None and params.refine != "off":
             from worker.windows import blend_into
 
-            seq, pin = blend_into(anchor, seq)
+            seq, held = blend_into(anchor, seq)
         seq, refine_report = run_refine(params, cond, subject.faces, seq, framed.masks[keep], S, refine_progress,
-                                        rest=subject.vertices, anchor=pin)
+                                        rest=subject.vertices, anchor=held)
     return WindowOutput(seq=seq, seq_no_jump=seq_nj, framed=framed, seg=seg, model_out=model_out, keep=keep,
                         runner=runner, subject=subject, refine=refine_report, warnings=warnings)
 

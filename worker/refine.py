@@ -502,8 +502,11 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
         # Temporal smoothness and depth.
         acc = nodes[2:] - 2 * nodes[1:-1] + nodes[:-2]  # (T - 2, K, 3)
         l_acc = (acc ** 2).sum(-1).mean() / ns2 if acc.numel() else q.new_zeros(())
-        accp = xp[2:] - 2 * xp[1:-1] + xp[:-2]  # (T - 2, P, 3)
-        l_accp = (accp ** 2).sum(-1).mean() / ns2 if accp.numel() else q.new_zeros(())
+        if cfg.w_acc_points and pb.T > 2:  # off in `full`: no second differences of every point there
+            accp = xp[2:] - 2 * xp[1:-1] + xp[:-2]  # (T - 2, P, 3)
+            l_accp = (accp ** 2).sum(-1).mean() / ns2
+        else:
+            l_accp = q.new_zeros(())
         l_depth = ((nodes[..., 2] - pb.g0[..., 2]) ** 2).mean() / ns2
         if pb.anchor is None:
             l_anchor = q.new_zeros(())

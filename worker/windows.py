@@ -88,11 +88,23 @@ def blend_into(shared: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, tupl
     o = shared.shape[0]
     if not 0 < o < frames.shape[0] or shared.shape[1:] != frames.shape[1:]:
         raise ValueError(f"shared {shared.shape} and frames {frames.shape}")
-    x = np.asarray(frames, dtype=np.float64)
-    x = x + (shared.mean(axis=(0, 1)) - x[:o].mean(axis=(0, 1)))
-    w = crossfade_weights(o)
-    x[:o] = (1.0 - w)[:, None, None] * shared + w[:, None, None] * x[:o]
-    return x, (shared, 1.0 - w)
+    x, _ = _fade_in(shared, np.asarray(frames, dtype=np.float64), align=True)
+    return x, (shared, 1.0 - crossfade_weights(o))
+
+
+def _fade_in(prev: np.ndarray, frames: np.ndarray, align: bool) -> tuple[np.ndarray, np.ndarray]:
+    """``frames`` (t, M, 3) cross-faded from ``prev`` (o, M, 3) over their first o frames, after translating
+    them so their first o frames' mean position is ``prev``'s when ``align`` -> (new frames, shift (3,)),
+    in the dtype of ``frames`` (float32 at least)."""
+    o = prev.shape[0]
+    dt = np.result_type(frames.dtype, np.float32)
+    shift = np.zeros(3, dtype=dt)
+    if align:
+        shift = (prev.mean(axis=(0, 1)) - frames[:o].mean(axis=(0, 1))).astype(dt)
+    x = frames.astype(dt) + shift
+    w = crossfade_weights(o).astype(dt)[:, None, None]
+    x[:o] = (1.0 - w) * prev + w * x[:o]
+    return x, shift
 
 
 def _check(T: int, overlap: int) -> None:
@@ -125,15 +137,9 @@ class Stitcher:
         if window.start + o != self.written and not (window.index == 0 and self.written == 0):
             raise ValueError(f"window {window.index} starts at {window.start}; {self.written} frames written")
         shift = np.zeros(3, dtype=np.float32)
-        if align and o:
-            shift = (self.seq[window.start : window.start + o].mean(axis=(0, 1))
-                     - frames[:o].mean(axis=(0, 1))).astype(np.float32)
-            frames = frames + shift
         if o:
-            w = crossfade_weights(o).astype(np.float32)[:, None, None]
-            prev = self.seq[window.start : window.start + o]
-            self.seq[window.start : window.start + o] = (1.0 - w) * prev + w * frames[:o]
-        self.seq[window.start + o : window.stop] = frames[o:]
+            frames, shift = _fade_in(self.seq[window.start : window.start + o], frames, align)
+        self.seq[window.start : window.stop] = frames
         self.written = window.stop
         return shift
 

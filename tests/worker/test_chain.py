@@ -213,5 +213,4 @@ def test_refined_windows_meet_where_the_previous_one_left_off(bundled, ten_secon
           f"(largest jump inside the windows {rep['seams'][0]['ratio_inside']:.2f}), "
           f"IoU {[round(w['silhouette_iou']['mean'], 3) for w in rep['windows']]}")
     assert second["shift"] <= 0.15, second
-    # The window's first shared frame is the previous window's, as pinned (weight ~1 there).
     assert np.isfinite(res.frames).all() and rep["output"]["frames"] == 112
