@@ -7,6 +7,7 @@ latter (engine clips of real train-assets), report on the former.
 
     .venv/bin/python bench/refine_sweep.py data/engine16 --mode fast --set lr_global_rot=0.05
     .venv/bin/python bench/refine_sweep.py ../shared/data/dev --image   # first frame only (pose retargeting)
+    .venv/bin/python bench/refine_sweep.py ../shared/data/dev --start truth   # from the answer: the losses' precision
     .venv/bin/python bench/refine_sweep.py data/engine24 --image --video-camera --mode full --seeds 3
     .venv/bin/python bench/refine_sweep.py data/engine24 --image --video-camera --mode full --restarts 3 --articulate
 
@@ -88,6 +89,10 @@ def main() -> None:
                     help="the job's step (refine_for_job from the static mesh): best of N sample seeds")
     ap.add_argument("--articulate", action="store_true",
                     help="with --image: the job's step with the part search first (worker/pose_search.py)")
+    ap.add_argument("--start", default="static", choices=["static", "truth"],
+                    help="refine from the condition mesh (the default) or from the ground truth itself, "
+                         "--shift frames later: the precision the losses allow from a near start")
+    ap.add_argument("--shift", type=int, default=0, help="with --start truth: frame t starts from truth t + shift")
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args()
@@ -114,9 +119,15 @@ def main() -> None:
         per_seed = []
         for seed in range(a.seeds):
             t0 = time.perf_counter()
-            start = np.repeat(wv[None], len(seq), axis=0)
+            if a.start == "truth":  # the welded truth: each welded vertex at its first original vertex
+                first = np.zeros(len(wv), np.int64)
+                first[inv[::-1]] = np.arange(len(inv))[::-1]
+                start = seq[np.clip(np.arange(len(seq)) + a.shift, 0, len(seq) - 1)][:, first]
+            else:
+                start = np.repeat(wv[None], len(seq), axis=0)
             if a.restarts > 1 or a.articulate:
-                job = refine_for_job(wv, wf, start, masks, iou_fn, cfg, "static", seed=seed, restarts=a.restarts,
+                job = refine_for_job(wv, wf, start, masks, iou_fn, cfg, "static" if a.start == "static" else "model",
+                                     seed=seed, restarts=a.restarts,
                                      articulate=a.articulate)
                 frames = start if job.frames is None else job.frames
             else:
