@@ -82,6 +82,14 @@ class RefineSettings:
     # Coarse-to-fine: (nodes, iterations) passes run first, each from the previous pass's result, the
     # rigid stage in the first pass only; then this level (``nodes``, ``iters``) from their result.
     coarse: tuple[tuple[int, int], ...] = ()
+    # Outline term, off (session 25): points on the render's outer outline, each pushed out where the float mask
+    # there is above 0.5 and in where below (the first variation of the area term ∫ (0.5 − mask) over the
+    # silhouette, whose minimum is the mask's own outline). From the truth of the dev clips (GT-rendered masks)
+    # `fast` ends at IoU 0.953 with 10, 0.914 without; on 16 engine clips from the static mesh 0.842 against
+    # 0.817 at the same EucD; but on the dev videos, from the model, 0.736 against 0.768 (fox 0.755 against
+    # 0.881), so it stays off until that is understood (docs/refine.md, session 25).
+    w_boundary: float = 0.0
+    boundary_step_px: float = 1.0  # outline points per framed pixel of contour edge
 
 
 #: After the restarts of a part-searched frame (``articulate``): up to this many rounds of a search from the
@@ -221,6 +229,7 @@ class _Masks:
     fg: np.ndarray  # (T, S, S) bool
     fg_count: np.ndarray  # (T,) foreground pixels, at least 1
     dt: torch.Tensor  # (T, 1, S, S) distance to the mask (0 inside), sampled bilinearly at pixel centres
+    soft: torch.Tensor  # (T, 1, S, S) the float masks
 
     @classmethod
     def of(cls, masks: np.ndarray) -> _Masks:
@@ -228,7 +237,8 @@ class _Masks:
         dt = np.stack([ndimage.distance_transform_edt(~m) for m in fg]).astype(np.float32)
         dt = np.maximum(dt - 0.5, 0.0)
         dt[~fg.any(axis=(1, 2))] = 0.0  # an empty frame says nothing
-        return cls(fg=fg, fg_count=np.maximum(fg.sum(axis=(1, 2)), 1), dt=torch.as_tensor(dt)[:, None])
+        return cls(fg=fg, fg_count=np.maximum(fg.sum(axis=(1, 2)), 1), dt=torch.as_tensor(dt)[:, None],
+                   soft=torch.as_tensor(np.clip(masks, 0.0, 1.0).astype(np.float32))[:, None])
 
 
 class _Problem:
@@ -247,9 +257,10 @@ class _Problem:
         x0 = (init - self.centre) / self.scale  # (T, N, 3)
         self.T, self.N = x0.shape[:2]
         self.faces = np.ascontiguousarray(faces, dtype=np.int64)
-        self.fg, self.fg_count, self.dt = masks.fg, masks.fg_count, masks.dt
+        self.fg, self.fg_count, self.dt, self.soft = masks.fg, masks.fg_count, masks.dt, masks.soft
         self.S = self.fg.shape[-1]
         edges = mesh_edges(self.faces)
+        self.edge_faces = _edge_faces(self.faces) if cfg.w_boundary else None  # for the outline term
         K = max(1, min(cfg.nodes, self.N))
         self.node_idx = control_nodes(c, K)
         dist = geodesic_distances(c, edges, self.node_idx) if len(edges) else np.linalg.norm(
@@ -387,6 +398,93 @@ def _coverage_targets(pb: _Problem, q: np.ndarray, covered: np.ndarray) -> tuple
     return torch.as_tensor(t), torch.as_tensor(k % M), torch.as_tensor(pix, dtype=torch.float32)
 
 
+def _edge_faces(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unique edges (E, 2) of ``faces`` and two faces of each (E, 2), -1 where an edge has one face only."""
+    f = np.asarray(faces, dtype=np.int64)
+    he = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    he.sort(axis=1)
+    fid = np.tile(np.arange(len(f)), 3)
+    uniq, inv = np.unique(he, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    order = np.argsort(inv, kind="stable")
+    first = np.full(len(uniq), -1, np.int64)
+    second = np.full(len(uniq), -1, np.int64)
+    seen = np.zeros(len(uniq), np.int64)
+    for k in order:  # at most two faces per edge are kept
+        e = inv[k]
+        if seen[e] == 0:
+            first[e] = fid[k]
+        elif seen[e] == 1:
+            second[e] = fid[k]
+        seen[e] += 1
+    return uniq, np.stack([first, second], axis=1)
+
+
+def _outline_points(pb: Any, x: np.ndarray, covered: np.ndarray, step: float) -> tuple | None:
+    """Points on the outer outline of each frame of ``x`` (T, N, 3, normalised) as ``pb`` sees it, ``covered``
+    (T, S, S) its render: -> (vertex i, vertex j, s, outward normal (2,), length ds), each padded per frame to
+    (T, C, ...) with ds = 0, or None. A point lies at ``(1 - s) x_i + s x_j`` on a contour edge (one face
+    towards the camera and one away, or a border edge), every ``step`` framed pixels, and is kept where exactly
+    one side of the edge (0.75 px off) is outside the render: the outer outline, not an inner fold."""
+    edges, ef = pb.edge_faces
+    T, S = x.shape[0], pb.S
+    f = pb.faces
+    x32 = x.astype(np.float32)
+    v0 = x32[:, f[:, 0]]
+    a1, a2 = x32[:, f[:, 1]] - v0, x32[:, f[:, 2]] - v0
+    w = v0 - pb.pos.astype(np.float32)  # the face's sign: (a1 x a2) . (v0 - camera)
+    facing = ((a1[..., 1] * a2[..., 2] - a1[..., 2] * a2[..., 1]) * w[..., 0]
+              + (a1[..., 2] * a2[..., 0] - a1[..., 0] * a2[..., 2]) * w[..., 1]
+              + (a1[..., 0] * a2[..., 1] - a1[..., 1] * a2[..., 0]) * w[..., 2]) < 0  # (T, F)
+    fa = facing[:, ef[:, 0]]
+    fb = np.where(ef[:, 1] >= 0, facing[:, np.maximum(ef[:, 1], 0)], ~fa)
+    contour = fa != fb  # (T, E)
+    uv = pb._camera_pixels(x) * pb.a + pb.b  # (T, N, 2) framed pixels
+    t_e, k_e = np.nonzero(contour)
+    e = edges[k_e]
+    pa, pb_ = uv[t_e, e[:, 0]], uv[t_e, e[:, 1]]
+    d = pb_ - pa
+    L = np.linalg.norm(d, axis=1)
+    ok = L > 1e-6
+    t_e, e, pa, d, L = t_e[ok], e[ok], pa[ok], d[ok], L[ok]
+    if not len(t_e):
+        return None
+    n = np.maximum(np.ceil(L / step), 1).astype(np.int64)
+    rep = np.repeat(np.arange(len(e)), n)
+    k = np.arange(len(rep)) - np.repeat(np.cumsum(n) - n, n)
+    sv = (k + 0.5) / n[rep]
+    pt = pa[rep] + sv[:, None] * d[rep]
+    nrm = np.stack([d[rep, 1], -d[rep, 0]], axis=1) / L[rep, None]
+    tr = t_e[rep]
+
+    def bg(q: np.ndarray) -> np.ndarray:
+        j = np.floor(q[:, 0]).astype(np.int64)
+        i = np.floor(q[:, 1]).astype(np.int64)
+        inside = (i >= 0) & (i < S) & (j >= 0) & (j < S)
+        out = np.ones(len(q), bool)
+        out[inside] = ~covered[tr[inside], i[inside], j[inside]]
+        return out
+
+    plus, minus = bg(pt + 0.75 * nrm), bg(pt - 0.75 * nrm)
+    keep = plus != minus
+    nrm = np.where(minus[:, None], -nrm, nrm)[keep]
+    t_all = tr[keep]
+    if not len(t_all):
+        return None
+    vi, vj, sv, ds = e[rep, 0][keep], e[rep, 1][keep], sv[keep], (L[rep] / n[rep])[keep]
+    order = np.argsort(t_all, kind="stable")
+    t_all, vi, vj, sv, ds, nrm = t_all[order], vi[order], vj[order], sv[order], ds[order], nrm[order]
+    counts = np.bincount(t_all, minlength=T)
+    C = int(counts.max())
+    slot = np.arange(len(t_all)) - np.repeat(np.cumsum(counts) - counts, counts)
+
+    def pad(v: np.ndarray, fill: float = 0.0) -> np.ndarray:
+        out = np.full((T, C) + v.shape[1:], fill, dtype=v.dtype)
+        out[t_all, slot] = v
+        return out
+    return pad(vi), pad(vj), pad(sv), pad(nrm), pad(ds)
+
+
 def refine_sequence(
     cond: np.ndarray,
     faces: np.ndarray,
@@ -464,6 +562,7 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
     ])
     losses: dict[str, float] = {}
     tgt = None
+    outline = None
     it = 0
     for it in range(total):
         if it == cfg.iters_global:  # second stage: the nodes move too
@@ -484,6 +583,28 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
         l_out = (d_out ** 2).mean()
         if covered is not None:  # nearest samples of the missed pixels, kept until the next refit
             tgt = _coverage_targets(pb, q.detach().numpy(), covered)
+            if cfg.w_boundary:
+                outline = _outline_points(pb, x_all, covered, cfg.boundary_step_px)
+                if outline is not None:
+                    oi, oj, os_, on, od = (torch.as_tensor(v) for v in outline)
+                    os_ = os_.float()[..., None]
+                    Wc = (1 - os_) * pb.W[oi] + os_ * pb.W[oj]  # (T, C, K) blend weights of the points
+                    tix = torch.arange(pb.T)[:, None]
+                    x0c = (1 - os_) * pb.x0[tix, oi] + os_ * pb.x0[tix, oj]  # (T, C, 3) on the start
+                    outline = (Wc, x0c, on.float(), od.float())
+        if cfg.w_boundary and outline is not None:
+            Wc, x0c, on, od = outline
+            Kn = Rn.shape[1]
+            Mc = torch.bmm(Wc, Rn.reshape(pb.T, Kn, 9)).reshape(pb.T, -1, 3, 3)
+            Cc = torch.bmm(Wc, cn)
+            xc = _global((Mc * x0c[:, :, None, :]).sum(-1) + Cc, pb, Rg, p)
+            qc = pb.project(xc)  # (T, C, 2)
+            mc = torch.nn.functional.grid_sample(pb.soft, (qc.detach() / pb.S * 2.0 - 1.0)[:, None], mode="bilinear",
+                                                 padding_mode="zeros", align_corners=False)[:, 0, 0]
+            # gradient per point: ds (0.5 - mask) along its outward normal (the loss value itself is a surrogate)
+            l_bnd = (od * (0.5 - mc) * (on * qc).sum(-1) / fgc[:, None]).sum() / pb.T
+        else:
+            l_bnd = q.new_zeros(())
         if tgt is None:
             l_cov = q.new_zeros(())
         else:
@@ -514,13 +635,14 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
             ap, aw = pb.anchor
             l_anchor = (aw[:, None] * ((xp[:len(aw)] - ap) ** 2).sum(-1)).mean() / ns2
         loss = (cfg.w_out * l_out + cfg.w_cov * l_cov + cfg.w_edge * l_edge + cfg.w_arap * l_arap
-                + cfg.w_acc * l_acc + cfg.w_acc_points * l_accp + cfg.w_depth * l_depth + cfg.w_anchor * l_anchor)
+                + cfg.w_acc * l_acc + cfg.w_acc_points * l_accp + cfg.w_depth * l_depth + cfg.w_anchor * l_anchor
+                + cfg.w_boundary * l_bnd)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         losses = {k: float(v.detach()) for k, v in (("total", loss), ("outside", l_out), ("coverage", l_cov),
                   ("edge", l_edge), ("arap", l_arap), ("acc", l_acc), ("acc_points", l_accp), ("depth", l_depth),
-                  ("anchor", l_anchor))}
+                  ("anchor", l_anchor), ("boundary", l_bnd))}
         if progress is not None and it % 10 == 0:
             progress(it / total)
         if cfg.max_seconds is not None and time.perf_counter() - t_start > cfg.max_seconds:

@@ -6,6 +6,8 @@ in the image plane, rendered with the training-data recipe (DESIGN.md §3 camera
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -258,3 +260,39 @@ def test_pipeline_reports_the_refinement(tmp_path) -> None:
     assert "refine" in res.report["timings_s"] and "refine" in seen and list(dict.fromkeys(seen)) == list(STAGES)
     off = animate(src, video, AnimateParams(steps=2, preview=False, refine="off"), tmp_path / "o.glb", runner=runner)
     assert off.report["refine"] is None
+
+
+def test_outline_term_holds_the_truth(scene) -> None:
+    """From the true sequence the silhouette terms drift off it (their optimum is not the truth); the outline
+    term (``w_boundary``) pushes each outline point towards the mask's own 0.5 level and keeps the fit closer."""
+    cond, faces, seq, masks = scene["cond"], scene["faces"], scene["seq"], scene["masks"]
+    plain = refine_sequence(cond, faces, seq, masks, QUICK, seed=0)
+    outline = refine_sequence(cond, faces, seq, masks, replace(QUICK, w_boundary=10.0), seed=0)
+    a, b = _iou(plain.frames, faces, masks).mean(), _iou(outline.frames, faces, masks).mean()
+    print(f"\nfrom the truth: IoU {a:.3f} without the outline term, {b:.3f} with it")
+    assert b > a + 0.01 and b > 0.95, (a, b)
+    assert outline.losses["boundary"] != 0.0 and plain.losses["boundary"] == 0.0
+
+
+def test_outline_points_lie_on_the_outer_outline_and_point_out() -> None:
+    from worker.refine import _Masks, _outline_points, _Problem
+
+    v, f = _bar()
+    x = np.repeat(v[None], 2, axis=0)
+    masks = render_framed_silhouettes(x, f, S).masks
+    pb = _Problem(v, f, x, _Masks.of(masks), replace(QUICK, w_boundary=1.0), seed=0)
+    xn = pb.x0.double().numpy()
+    covered = pb.render(xn)
+    vi, vj, s, nrm, ds = _outline_points(pb, xn, covered, 1.0)
+    keep = ds[0] > 0
+    uv = pb._camera_pixels(xn[0]) * pb.a + pb.b
+    pts = (1 - s[0, keep, None]) * uv[vi[0, keep]] + s[0, keep, None] * uv[vj[0, keep]]
+    centre = uv.mean(axis=0)
+    # The bar's outline is a rectangle: every point is near its border, its normal points away from the centre,
+    # and the points' spacing adds up to about the rectangle's perimeter.
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    border = np.minimum(np.abs(pts - lo), np.abs(pts - hi)).min(axis=1)
+    assert border.max() < 1.0, border.max()
+    assert np.all(((pts - centre) * nrm[0, keep]).sum(axis=1) > 0)
+    perimeter = 2 * float((hi - lo).sum())
+    assert 0.9 * perimeter < ds[0, keep].sum() < 1.3 * perimeter, (ds[0, keep].sum(), perimeter)
