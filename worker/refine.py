@@ -82,14 +82,19 @@ class RefineSettings:
     # Coarse-to-fine: (nodes, iterations) passes run first, each from the previous pass's result, the
     # rigid stage in the first pass only; then this level (``nodes``, ``iters``) from their result.
     coarse: tuple[tuple[int, int], ...] = ()
-    # Outline term, off (session 25): points on the render's outer outline, each pushed out where the float mask
-    # there is above 0.5 and in where below (the first variation of the area term ∫ (0.5 − mask) over the
-    # silhouette, whose minimum is the mask's own outline). From the truth of the dev clips (GT-rendered masks)
-    # `fast` ends at IoU 0.953 with 10, 0.914 without; on 16 engine clips from the static mesh 0.842 against
-    # 0.817 at the same EucD; but on the dev videos, from the model, 0.736 against 0.768 (fox 0.755 against
-    # 0.881), so it stays off until that is understood (docs/refine.md, session 25).
+    # Outline term (session 25; 10 in `fast`, 0 in `full`): points on the render's outer outline, each pushed out
+    # where the float mask there is above 0.5 and in where below: the first variation of the area term
+    # ∫ (0.5 − mask) over the silhouette, whose minimum is the mask's own outline. The point terms above have
+    # their minimum off the truth: from the truth of the dev clips `fast` ended at IoU 0.914 without it, 0.953
+    # with it. On 16 engine clips, `fast` from the static mesh (with ``frame_grad``): weight 0 / 5 / 10 / 30 gave
+    # IoU 0.832 / 0.873 / 0.889 / 0.864, EucD 0.157 / 0.151 / 0.153 / 0.203 (docs/refine.md).
     w_boundary: float = 0.0
     boundary_step_px: float = 1.0  # outline points per framed pixel of contour edge
+    # The framing (union box of the projections, DESIGN.md §3) as a differentiable function of the four extreme
+    # points, between refits (session 25; on in `fast`, off in `full`). Refitted without gradient only, it hid a
+    # shift of the whole sequence: moving every frame moves the union box with it, so the framed image did not
+    # change and the fit kept a fixed offset (the dev fox: 3 px sideways, IoU 0.61 with the outline term on).
+    frame_grad: bool = False
 
 
 #: After the restarts of a part-searched frame (``articulate``): up to this many rounds of a search from the
@@ -113,7 +118,7 @@ def after_search(cfg: RefineSettings) -> RefineSettings:
 
 MODES: dict[str, RefineSettings] = {
     "fast": RefineSettings(nodes=64, samples=1000, iters_global=30, iters=90, coarse=((16, 60),), cover_every=6,
-                           w_acc_points=3.0),
+                           w_acc_points=3.0, w_boundary=10.0, frame_grad=True),
     "full": RefineSettings(nodes=128, samples=2000, edge_subset=1000, iters_global=50, iters=200,
                            coarse=((16, 100), (48, 100))),
 }
@@ -318,14 +323,35 @@ class _Problem:
         d = np.maximum(-pc[..., 2], self.near)
         return np.stack([self.cxy[0] + self.f * pc[..., 0] / d, self.cxy[1] - self.f * pc[..., 1] / d], -1)
 
-    def project(self, x: torch.Tensor) -> torch.Tensor:
-        """World (normalised) points (..., 3) -> framed pixel coordinates (..., 2)."""
+    def camera_pixels(self, x: torch.Tensor) -> torch.Tensor:
+        """World (normalised) points (..., 3) -> the camera's pixel coordinates (..., 2), before the framing."""
         R = torch.as_tensor(self.R, dtype=x.dtype)
         pc = (x - torch.as_tensor(self.pos, dtype=x.dtype)) @ R.T
         d = (-pc[..., 2]).clamp_min(self.near)
-        u = self.a * (self.cxy[0] + self.f * pc[..., 0] / d) + self.b[0]
-        v = self.a * (self.cxy[1] - self.f * pc[..., 1] / d) + self.b[1]
-        return torch.stack([u, v], -1)
+        return torch.stack([self.cxy[0] + self.f * pc[..., 0] / d, self.cxy[1] - self.f * pc[..., 1] / d], -1)
+
+    def project(self, x: torch.Tensor, a: Any = None, b: Any = None) -> torch.Tensor:
+        """World (normalised) points (..., 3) -> framed pixel coordinates (..., 2), framed by the last refit or
+        by the given similarity ``a`` (scale), ``b`` (2,) (tensors, to carry its gradient)."""
+        a = self.a if a is None else a
+        b = torch.as_tensor(self.b, dtype=x.dtype) if b is None else b
+        return a * self.camera_pixels(x) + b
+
+    def extremes(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(frame, vertex) of the leftmost, rightmost, top and bottom projections of ``x`` (T, N, 3): the points
+        whose union box frames the video."""
+        uv = self._camera_pixels(x).reshape(-1, 2)
+        flat = np.array([uv[:, 0].argmin(), uv[:, 0].argmax(), uv[:, 1].argmin(), uv[:, 1].argmax()])
+        return flat // x.shape[1], flat % x.shape[1]
+
+    def framing(self, ext: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The framing similarity (a, b) from the camera pixels ``ext`` (4, 2) of the extreme points, as
+        :meth:`refit` computes it, as a differentiable function of them."""
+        lo = torch.stack([ext[0, 0], ext[2, 1]])
+        hi = torch.stack([ext[1, 0], ext[3, 1]])
+        side = ((hi - lo).max() * FRAME_MARGIN).clamp_min(1e-9)
+        a = self.S / side
+        return a, -a * (0.5 * (lo + hi) - 0.5 * side)
 
     def render(self, x: np.ndarray) -> np.ndarray:
         """Binary silhouettes (T, S, S) of (normalised) vertices ``x`` (T, N, 3) in framed pixels."""
@@ -407,16 +433,15 @@ def _edge_faces(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     uniq, inv = np.unique(he, axis=0, return_inverse=True)
     inv = inv.reshape(-1)
     order = np.argsort(inv, kind="stable")
+    e_sorted, f_sorted = inv[order], fid[order]
+    head = np.flatnonzero(np.r_[True, e_sorted[1:] != e_sorted[:-1]])  # each edge's first half-edge
     first = np.full(len(uniq), -1, np.int64)
     second = np.full(len(uniq), -1, np.int64)
-    seen = np.zeros(len(uniq), np.int64)
-    for k in order:  # at most two faces per edge are kept
-        e = inv[k]
-        if seen[e] == 0:
-            first[e] = fid[k]
-        elif seen[e] == 1:
-            second[e] = fid[k]
-        seen[e] += 1
+    first[e_sorted[head]] = f_sorted[head]
+    nxt = head + 1
+    two = nxt[nxt < len(e_sorted)]
+    two = two[e_sorted[two] == e_sorted[two - 1]]  # edges with a second face (a third one is ignored)
+    second[e_sorted[two]] = f_sorted[two]
     return uniq, np.stack([first, second], axis=1)
 
 
@@ -573,10 +598,17 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
             with torch.no_grad():
                 x_all = _all_vertices(pb, p).double().numpy()
                 pb.refit(x_all)
+                if cfg.frame_grad:
+                    et, en = pb.extremes(x_all)
+                    et, en = torch.as_tensor(et), torch.as_tensor(en)
                 covered = pb.render(x_all)
         Rn, cn, Rg, nodes = _node_transforms(pb, p)
         xp = _global(_apply(pb.Wp, pb.xp0, Rn, cn), pb, Rg, p)  # (T, P, 3)
-        q = pb.project(xp[:, :pb.M])  # (T, M, 2) framed pixels of the surface samples
+        fa = fb = None
+        if cfg.frame_grad:
+            xe = _global(_apply(pb.W[en], pb.x0[:, en], Rn, cn), pb, Rg, p)[et, torch.arange(4)]  # (4, 3)
+            fa, fb = pb.framing(pb.camera_pixels(xe))
+        q = pb.project(xp[:, :pb.M], fa, fb)  # (T, M, 2) framed pixels of the surface samples
         grid = (q / pb.S * 2.0 - 1.0)[:, None]  # (T, 1, M, 2) for grid_sample (align_corners=False)
         d_out = torch.nn.functional.grid_sample(pb.dt, grid, mode="bilinear", padding_mode="border",
                                                 align_corners=False)[:, 0, 0]  # (T, M)
@@ -598,7 +630,7 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
             Mc = torch.bmm(Wc, Rn.reshape(pb.T, Kn, 9)).reshape(pb.T, -1, 3, 3)
             Cc = torch.bmm(Wc, cn)
             xc = _global((Mc * x0c[:, :, None, :]).sum(-1) + Cc, pb, Rg, p)
-            qc = pb.project(xc)  # (T, C, 2)
+            qc = pb.project(xc, fa, fb)  # (T, C, 2)
             mc = torch.nn.functional.grid_sample(pb.soft, (qc.detach() / pb.S * 2.0 - 1.0)[:, None], mode="bilinear",
                                                  padding_mode="zeros", align_corners=False)[:, 0, 0]
             # gradient per point: ds (0.5 - mask) along its outward normal (the loss value itself is a surrogate)

@@ -266,8 +266,8 @@ def test_outline_term_holds_the_truth(scene) -> None:
     """From the true sequence the silhouette terms drift off it (their optimum is not the truth); the outline
     term (``w_boundary``) pushes each outline point towards the mask's own 0.5 level and keeps the fit closer."""
     cond, faces, seq, masks = scene["cond"], scene["faces"], scene["seq"], scene["masks"]
-    plain = refine_sequence(cond, faces, seq, masks, QUICK, seed=0)
-    outline = refine_sequence(cond, faces, seq, masks, replace(QUICK, w_boundary=10.0), seed=0)
+    plain = refine_sequence(cond, faces, seq, masks, replace(QUICK, w_boundary=0.0, frame_grad=False), seed=0)
+    outline = refine_sequence(cond, faces, seq, masks, replace(QUICK, w_boundary=10.0, frame_grad=False), seed=0)
     a, b = _iou(plain.frames, faces, masks).mean(), _iou(outline.frames, faces, masks).mean()
     print(f"\nfrom the truth: IoU {a:.3f} without the outline term, {b:.3f} with it")
     assert b > a + 0.01 and b > 0.95, (a, b)
@@ -296,3 +296,30 @@ def test_outline_points_lie_on_the_outer_outline_and_point_out() -> None:
     assert np.all(((pts - centre) * nrm[0, keep]).sum(axis=1) > 0)
     perimeter = 2 * float((hi - lo).sum())
     assert 0.9 * perimeter < ds[0, keep].sum() < 1.3 * perimeter, (ds[0, keep].sum(), perimeter)
+
+
+def test_framing_is_the_refit_and_carries_the_gradient(scene) -> None:
+    """The framing of the video (union box of the projections, DESIGN.md §3) as a function of the four extreme
+    points: the same similarity as the refit's closed form, and moving an extreme point moves every frame."""
+    from worker.refine import _Masks, _Problem
+
+    cond, faces, seq, masks = scene["cond"], scene["faces"], scene["seq"], scene["masks"]
+    pb = _Problem(cond, faces, seq, _Masks.of(masks), QUICK, seed=0)
+    x = pb.x0.double()
+    pb.refit(x.numpy())
+    et, en = pb.extremes(x.numpy())
+    pts = x[torch.as_tensor(et), torch.as_tensor(en)].clone().requires_grad_(True)
+    a, b = pb.framing(pb.camera_pixels(pts))
+    np.testing.assert_allclose(float(a.detach()), pb.a, rtol=1e-9)
+    np.testing.assert_allclose(b.detach().numpy(), pb.b, rtol=1e-9, atol=1e-9)
+    # The rightmost point moved further right widens the box: the scale falls and the frame shifts.
+    a.backward()
+    assert pts.grad is not None and float(pts.grad[1].abs().sum()) > 0
+
+
+def test_edge_faces_of_an_open_mesh() -> None:
+    from worker.refine import _edge_faces
+
+    edges, ef = _edge_faces(np.array([[0, 1, 2], [0, 2, 3]]))
+    by_edge = {tuple(e): tuple(f) for e, f in zip(edges.tolist(), ef.tolist(), strict=True)}
+    assert by_edge == {(0, 1): (0, -1), (1, 2): (0, -1), (0, 2): (0, 1), (2, 3): (1, -1), (0, 3): (1, -1)}
