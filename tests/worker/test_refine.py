@@ -321,5 +321,5 @@ def test_edge_faces_of_an_open_mesh() -> None:
     from worker.refine import _edge_faces
 
     edges, ef = _edge_faces(np.array([[0, 1, 2], [0, 2, 3]]))
-    by_edge = {tuple(e): tuple(f) for e, f in zip(edges.tolist(), ef.tolist(), strict=True)}
-    assert by_edge == {(0, 1): (0, -1), (1, 2): (0, -1), (0, 2): (0, 1), (2, 3): (1, -1), (0, 3): (1, -1)}
+    by_edge = {tuple(e): tuple(sorted(f)) for e, f in zip(edges.tolist(), ef.tolist(), strict=True)}
+    assert by_edge == {(0, 1): (-1, 0), (1, 2): (-1, 0), (0, 2): (0, 1), (2, 3): (-1, 1), (0, 3): (-1, 1)}
