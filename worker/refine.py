@@ -400,6 +400,19 @@ def _apply(W: torch.Tensor, x0: torch.Tensor, Rn: torch.Tensor, cn: torch.Tensor
     return (M * x0[:, :, None, :]).sum(-1) + C
 
 
+def _points_at(pb: _Problem, p: _Params, t: torch.Tensor, n: torch.Tensor, Rn: torch.Tensor, cn: torch.Tensor,
+               Rg: torch.Tensor) -> torch.Tensor:
+    """Vertices ``n`` (P,) deformed at frames ``t`` (P,) -> (P, 3): :func:`_apply` and :func:`_global` for a
+    few (frame, vertex) pairs without deforming every frame."""
+    W = pb.W[n]  # (P, K)
+    M = torch.einsum("pk,pkab->pab", W, Rn[t])
+    C = torch.einsum("pk,pka->pa", W, cn[t])
+    x = (M * pb.x0[t, n][:, None, :]).sum(-1) + C
+    ctr = pb.c0[t]
+    shift = torch.cat([p.g_shift[t], torch.zeros_like(p.g_shift[t, :1])], dim=-1)
+    return torch.einsum("pab,pb->pa", Rg[t], x - ctr) + ctr + shift
+
+
 def _all_vertices(pb: _Problem, p: _Params) -> torch.Tensor:
     """Every vertex (T, N, 3), normalised units (call under no_grad)."""
     Rn, cn, Rg, _ = _node_transforms(pb, p)
@@ -606,7 +619,7 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
         xp = _global(_apply(pb.Wp, pb.xp0, Rn, cn), pb, Rg, p)  # (T, P, 3)
         fa = fb = None
         if cfg.frame_grad:
-            xe = _global(_apply(pb.W[en], pb.x0[:, en], Rn, cn), pb, Rg, p)[et, torch.arange(4)]  # (4, 3)
+            xe = _points_at(pb, p, et, en, Rn, cn, Rg)  # (4, 3)
             fa, fb = pb.framing(pb.camera_pixels(xe))
         q = pb.project(xp[:, :pb.M], fa, fb)  # (T, M, 2) framed pixels of the surface samples
         grid = (q / pb.S * 2.0 - 1.0)[:, None]  # (T, 1, M, 2) for grid_sample (align_corners=False)
