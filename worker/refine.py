@@ -87,7 +87,8 @@ class RefineSettings:
     # ∫ (0.5 − mask) over the silhouette, whose minimum is the mask's own outline. The point terms above have
     # their minimum off the truth: from the truth of the dev clips `fast` ended at IoU 0.914 without it, 0.953
     # with it. On 16 engine clips, `fast` from the static mesh (with ``frame_grad``): weight 0 / 5 / 10 / 30 gave
-    # IoU 0.832 / 0.873 / 0.889 / 0.864, EucD 0.157 / 0.151 / 0.153 / 0.203 (docs/refine.md).
+    # IoU 0.832 / 0.873 / 0.889 / 0.864, EucD 0.157 / 0.151 / 0.153 / 0.203 (one seed; rounding alone moves that
+    # mean by 0.02). Over 3 seeds, this `fast` against session 24's: IoU 0.880 / 0.810, EucD 0.151 / 0.155.
     w_boundary: float = 0.0
     boundary_step_px: float = 1.0  # outline points per framed pixel of contour edge
     # The framing (union box of the projections, DESIGN.md §3) as a differentiable function of the four extreme
