@@ -82,13 +82,15 @@ class RefineSettings:
     # Coarse-to-fine: (nodes, iterations) passes run first, each from the previous pass's result, the
     # rigid stage in the first pass only; then this level (``nodes``, ``iters``) from their result.
     coarse: tuple[tuple[int, int], ...] = ()
-    # Outline term (session 25; 10 in `fast`, 0 in `full`): points on the render's outer outline, each pushed out
-    # where the float mask there is above 0.5 and in where below: the first variation of the area term
-    # ∫ (0.5 − mask) over the silhouette, whose minimum is the mask's own outline. The point terms above have
-    # their minimum off the truth: from the truth of the dev clips `fast` ended at IoU 0.914 without it, 0.953
-    # with it. On 16 engine clips, `fast` from the static mesh (with ``frame_grad``): weight 0 / 5 / 10 / 30 gave
-    # IoU 0.832 / 0.873 / 0.889 / 0.864, EucD 0.157 / 0.151 / 0.153 / 0.203 (one seed; rounding alone moves that
-    # mean by 0.02). Over 3 seeds, this `fast` against session 24's: IoU 0.880 / 0.810, EucD 0.151 / 0.155.
+    # Outline term (session 25; 10 in both modes, `full`'s last pass cut from 200 to 120 iterations for it):
+    # points on the render's outer outline, each pushed out where the float mask there is above 0.5 and in where
+    # below: the first variation of the area term ∫ (0.5 − mask) over the silhouette, whose minimum is the mask's
+    # own outline. The point terms above have their minimum off the truth: from the truth of the dev clips `fast`
+    # ended at IoU 0.914 without it, 0.953 with it. On 16 engine clips, `fast` from the static mesh (with
+    # ``frame_grad``): weight 0 / 5 / 10 / 30 gave IoU 0.832 / 0.873 / 0.889 / 0.864, EucD 0.157 / 0.151 / 0.153 /
+    # 0.203 (one seed; rounding alone moves that mean by 0.02). Over 3 seeds, this `fast` against session 24's:
+    # IoU 0.880 / 0.810, EucD 0.151 / 0.155. `full` on 8 of them: IoU 0.940 / EucD 0.146 at 18.8 s per clip,
+    # against 0.902 / 0.144 at 18.4 s before (docs/refine.md).
     w_boundary: float = 0.0
     boundary_step_px: float = 1.0  # outline points per framed pixel of contour edge
     # The framing (union box of the projections, DESIGN.md §3) as a differentiable function of the four extreme
@@ -120,8 +122,8 @@ def after_search(cfg: RefineSettings) -> RefineSettings:
 MODES: dict[str, RefineSettings] = {
     "fast": RefineSettings(nodes=64, samples=1000, iters_global=30, iters=90, coarse=((16, 60),), cover_every=6,
                            w_acc_points=3.0, w_boundary=10.0, frame_grad=True),
-    "full": RefineSettings(nodes=128, samples=2000, edge_subset=1000, iters_global=50, iters=200,
-                           coarse=((16, 100), (48, 100))),
+    "full": RefineSettings(nodes=128, samples=2000, edge_subset=1000, iters_global=50, iters=120,
+                           coarse=((16, 100), (48, 100)), w_boundary=10.0),
 }
 
 
