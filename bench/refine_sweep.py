@@ -116,15 +116,15 @@ def main() -> None:
         def iou_fn(x: np.ndarray, wf: np.ndarray = wf, masks: np.ndarray = masks) -> np.ndarray:
             return silhouette_iou(render_framed_silhouettes(x, wf, S).masks, masks)
 
+        if a.start == "truth":  # the welded truth: each welded vertex at its first original vertex
+            first = np.zeros(len(wv), np.int64)
+            first[inv[::-1]] = np.arange(len(inv))[::-1]
+            start = seq[np.clip(np.arange(len(seq)) + a.shift, 0, len(seq) - 1)][:, first]
+        else:
+            start = np.repeat(wv[None], len(seq), axis=0)
         per_seed = []
         for seed in range(a.seeds):
             t0 = time.perf_counter()
-            if a.start == "truth":  # the welded truth: each welded vertex at its first original vertex
-                first = np.zeros(len(wv), np.int64)
-                first[inv[::-1]] = np.arange(len(inv))[::-1]
-                start = seq[np.clip(np.arange(len(seq)) + a.shift, 0, len(seq) - 1)][:, first]
-            else:
-                start = np.repeat(wv[None], len(seq), axis=0)
             if a.restarts > 1 or a.articulate:
                 job = refine_for_job(wv, wf, start, masks, iou_fn, cfg, "static" if a.start == "static" else "model",
                                      seed=seed, restarts=a.restarts,

@@ -140,13 +140,19 @@ class RefineResult:
 
 
 # ------------------------------------------------------------------------------------ geometry helpers
+def _half_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every triangle side of ``faces`` (F, 3) as a sorted vertex pair (H, 2), and its face (H,); degenerate
+    sides (both ends the same vertex) left out."""
+    f = np.asarray(faces, dtype=np.int64)
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    fid = np.tile(np.arange(len(f)), 3)
+    ok = e[:, 0] != e[:, 1]
+    return e[ok], fid[ok]
+
+
 def mesh_edges(faces: np.ndarray) -> np.ndarray:
     """Unique undirected edges (E, 2) int64 of triangles ``faces`` (F, 3)."""
-    f = np.asarray(faces, dtype=np.int64)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e = np.sort(e, axis=1)
-    e = e[e[:, 0] != e[:, 1]]
-    return np.unique(e, axis=0)
+    return np.unique(_half_edges(faces)[0], axis=0)
 
 
 def edge_distortion(seq: np.ndarray, cond: np.ndarray, faces: np.ndarray) -> float:
@@ -267,8 +273,9 @@ class _Problem:
         self.faces = np.ascontiguousarray(faces, dtype=np.int64)
         self.fg, self.fg_count, self.dt, self.soft = masks.fg, masks.fg_count, masks.dt, masks.soft
         self.S = self.fg.shape[-1]
-        edges = mesh_edges(self.faces)
-        self.edge_faces = _edge_faces(self.faces) if cfg.w_boundary else None  # for the outline term
+        # the outline term also needs each edge's faces
+        self.edge_faces = _edge_faces(self.faces) if cfg.w_boundary else None
+        edges = mesh_edges(self.faces) if self.edge_faces is None else self.edge_faces[0]
         K = max(1, min(cfg.nodes, self.N))
         self.node_idx = control_nodes(c, K)
         dist = geodesic_distances(c, edges, self.node_idx) if len(edges) else np.linalg.norm(
@@ -305,21 +312,24 @@ class _Problem:
         self.c0 = self.x0.mean(dim=1)  # (T, 3) centroid of each start frame
         self.refit(x0)
 
-    def refit(self, x: np.ndarray) -> None:
+    def refit(self, x: np.ndarray) -> np.ndarray:
         """The video's camera and framing for the sequence ``x`` (T, N, 3), as DESIGN.md §3 makes them.
 
         The camera is :func:`~model.camera.fit_camera` of ``x``; the framing is the similarity that maps
         the square box around the union bounding box of the projections (side × FRAME_MARGIN) onto the
         S × S frame: closed form from the boxes, the rule that framed the video's masks.
+        Returns the camera pixels (T, N, 2) of ``x``, before the framing.
         """
         cam = fit_camera(x, size=(self.S, self.S))
         self.R, self.pos = cam.rotation(), np.asarray(cam.position)
         self.f, self.cxy, self.near = cam.focal[0], np.asarray(cam.principal_point), cam.near
-        uv = self._camera_pixels(x).reshape(-1, 2)
+        pixels = self._camera_pixels(x)
+        uv = pixels.reshape(-1, 2)
         lo, hi = uv.min(axis=0), uv.max(axis=0)
         side = max(float((hi - lo).max()) * FRAME_MARGIN, 1e-9)
         self.a = self.S / side
         self.b = -self.a * (0.5 * (lo + hi) - 0.5 * side)
+        return pixels
 
     def _camera_pixels(self, x: np.ndarray) -> np.ndarray:
         pc = (x - self.pos) @ self.R.T
@@ -340,12 +350,13 @@ class _Problem:
         b = torch.as_tensor(self.b, dtype=x.dtype) if b is None else b
         return a * self.camera_pixels(x) + b
 
-    def extremes(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(frame, vertex) of the leftmost, rightmost, top and bottom projections of ``x`` (T, N, 3): the points
-        whose union box frames the video."""
-        uv = self._camera_pixels(x).reshape(-1, 2)
+    @staticmethod
+    def extremes(pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(frame, vertex) of the leftmost, rightmost, top and bottom of the camera ``pixels`` (T, N, 2) that
+        :meth:`refit` returns: the points whose union box frames the video."""
+        uv = pixels.reshape(-1, 2)
         flat = np.array([uv[:, 0].argmin(), uv[:, 0].argmax(), uv[:, 1].argmin(), uv[:, 1].argmax()])
-        return flat // x.shape[1], flat % x.shape[1]
+        return flat // pixels.shape[1], flat % pixels.shape[1]
 
     def framing(self, ext: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The framing similarity (a, b) from the camera pixels ``ext`` (4, 2) of the extreme points, as
@@ -396,10 +407,15 @@ def _global(x: torch.Tensor, pb: _Problem, Rg: torch.Tensor, p: _Params) -> torc
 
 
 def _apply(W: torch.Tensor, x0: torch.Tensor, Rn: torch.Tensor, cn: torch.Tensor) -> torch.Tensor:
-    """Embedded deformation of points ``x0`` (T, P, 3) with weights ``W`` (P, K) -> (T, P, 3)."""
+    """Embedded deformation of points ``x0`` (T, P, 3) with weights ``W`` (P, K), the same points in every
+    frame, or (T, P, K), points of their own per frame (the outline's) -> (T, P, 3)."""
     T, K = Rn.shape[:2]
-    M = (W @ Rn.permute(1, 0, 2, 3).reshape(K, -1)).reshape(-1, T, 3, 3).permute(1, 0, 2, 3)  # (T, P, 3, 3)
-    C = (W @ cn.permute(1, 0, 2).reshape(K, -1)).reshape(-1, T, 3).permute(1, 0, 2)  # (T, P, 3)
+    if W.dim() == 3:
+        M = torch.bmm(W, Rn.reshape(T, K, 9)).reshape(T, -1, 3, 3)
+        C = torch.bmm(W, cn)
+    else:
+        M = (W @ Rn.permute(1, 0, 2, 3).reshape(K, -1)).reshape(-1, T, 3, 3).permute(1, 0, 2, 3)  # (T, P, 3, 3)
+        C = (W @ cn.permute(1, 0, 2).reshape(K, -1)).reshape(-1, T, 3).permute(1, 0, 2)  # (T, P, 3)
     return (M * x0[:, :, None, :]).sum(-1) + C
 
 
@@ -441,11 +457,8 @@ def _coverage_targets(pb: _Problem, q: np.ndarray, covered: np.ndarray) -> tuple
 
 
 def _edge_faces(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unique edges (E, 2) of ``faces`` and two faces of each (E, 2), -1 where an edge has one face only."""
-    f = np.asarray(faces, dtype=np.int64)
-    he = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    he.sort(axis=1)
-    fid = np.tile(np.arange(len(f)), 3)
+    """The edges of :func:`mesh_edges` (E, 2) and two faces of each (E, 2), -1 where an edge has one face only."""
+    he, fid = _half_edges(faces)
     uniq, inv = np.unique(he, axis=0, return_inverse=True)
     inv = inv.reshape(-1)
     order = np.argsort(inv, kind="stable")
@@ -461,15 +474,18 @@ def _edge_faces(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return uniq, np.stack([first, second], axis=1)
 
 
-def _outline_points(pb: Any, x: np.ndarray, covered: np.ndarray, step: float) -> tuple | None:
-    """Points on the outer outline of each frame of ``x`` (T, N, 3, normalised) as ``pb`` sees it, ``covered``
-    (T, S, S) its render: -> (vertex i, vertex j, s, outward normal (2,), length ds), each padded per frame to
-    (T, C, ...) with ds = 0, or None. A point lies at ``(1 - s) x_i + s x_j`` on a contour edge (one face
-    towards the camera and one away, or a border edge), every ``step`` framed pixels, and is kept where exactly
-    one side of the edge (0.75 px off) is outside the render: the outer outline, not an inner fold."""
+def _outline_points(pb: Any, x: np.ndarray, uv: np.ndarray, covered: np.ndarray, step: float) -> tuple | None:
+    """Points on the outer outline of each frame of ``x`` (T, N, 3, normalised) as ``pb`` sees it, ``uv``
+    (T, N, 2) its framed pixels and ``covered`` (T, S, S) its render -> (blend weights (T, C, K), positions on
+    the start sequence (T, C, 3), outward normals (T, C, 2), lengths ds (T, C)), padded per frame with ds = 0, or
+    None. A point lies at ``(1 - s) x_i + s x_j`` on a contour edge (one face towards the camera and one away,
+    or a border edge), every ``step`` framed pixels, and is kept where exactly one side of the edge (0.75 px
+    off) is outside the render: the outer outline, not an inner fold."""
     edges, ef = pb.edge_faces
     T, S = x.shape[0], pb.S
     f = pb.faces
+    # float32 and the cross product written out: faster than np.cross in float64 here (the extraction runs at
+    # every coverage render)
     x32 = x.astype(np.float32)
     v0 = x32[:, f[:, 0]]
     a1, a2 = x32[:, f[:, 1]] - v0, x32[:, f[:, 2]] - v0
@@ -480,7 +496,6 @@ def _outline_points(pb: Any, x: np.ndarray, covered: np.ndarray, step: float) ->
     fa = facing[:, ef[:, 0]]
     fb = np.where(ef[:, 1] >= 0, facing[:, np.maximum(ef[:, 1], 0)], ~fa)
     contour = fa != fb  # (T, E)
-    uv = pb._camera_pixels(x) * pb.a + pb.b  # (T, N, 2) framed pixels
     t_e, k_e = np.nonzero(contour)
     e = edges[k_e]
     pa, pb_ = uv[t_e, e[:, 0]], uv[t_e, e[:, 1]]
@@ -519,11 +534,16 @@ def _outline_points(pb: Any, x: np.ndarray, covered: np.ndarray, step: float) ->
     C = int(counts.max())
     slot = np.arange(len(t_all)) - np.repeat(np.cumsum(counts) - counts, counts)
 
-    def pad(v: np.ndarray, fill: float = 0.0) -> np.ndarray:
-        out = np.full((T, C) + v.shape[1:], fill, dtype=v.dtype)
+    def pad(v: np.ndarray) -> torch.Tensor:
+        out = np.zeros((T, C) + v.shape[1:], dtype=v.dtype)
         out[t_all, slot] = v
-        return out
-    return pad(vi), pad(vj), pad(sv), pad(nrm), pad(ds)
+        return torch.as_tensor(out)
+
+    oi, oj, s = pad(vi), pad(vj), pad(sv).float()[..., None]
+    W = (1 - s) * pb.W[oi] + s * pb.W[oj]  # (T, C, K) blend weights of the points
+    tix = torch.arange(T)[:, None]
+    x0 = (1 - s) * pb.x0[tix, oi] + s * pb.x0[tix, oj]  # (T, C, 3) on the start sequence
+    return W, x0, pad(nrm).float(), pad(ds).float()
 
 
 def refine_sequence(
@@ -613,9 +633,9 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
         if it % cfg.cover_every == 0:  # refit camera and framing; which mask pixels the mesh misses
             with torch.no_grad():
                 x_all = _all_vertices(pb, p).double().numpy()
-                pb.refit(x_all)
+                uv = pb.refit(x_all)
                 if cfg.frame_grad:
-                    et, en = pb.extremes(x_all)
+                    et, en = pb.extremes(uv)
                     et, en = torch.as_tensor(et), torch.as_tensor(en)
                 covered = pb.render(x_all)
         Rn, cn, Rg, nodes = _node_transforms(pb, p)
@@ -632,21 +652,10 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
         if covered is not None:  # nearest samples of the missed pixels, kept until the next refit
             tgt = _coverage_targets(pb, q.detach().numpy(), covered)
             if cfg.w_boundary:
-                outline = _outline_points(pb, x_all, covered, cfg.boundary_step_px)
-                if outline is not None:
-                    oi, oj, os_, on, od = (torch.as_tensor(v) for v in outline)
-                    os_ = os_.float()[..., None]
-                    Wc = (1 - os_) * pb.W[oi] + os_ * pb.W[oj]  # (T, C, K) blend weights of the points
-                    tix = torch.arange(pb.T)[:, None]
-                    x0c = (1 - os_) * pb.x0[tix, oi] + os_ * pb.x0[tix, oj]  # (T, C, 3) on the start
-                    outline = (Wc, x0c, on.float(), od.float())
+                outline = _outline_points(pb, x_all, uv * pb.a + pb.b, covered, cfg.boundary_step_px)
         if cfg.w_boundary and outline is not None:
             Wc, x0c, on, od = outline
-            Kn = Rn.shape[1]
-            Mc = torch.bmm(Wc, Rn.reshape(pb.T, Kn, 9)).reshape(pb.T, -1, 3, 3)
-            Cc = torch.bmm(Wc, cn)
-            xc = _global((Mc * x0c[:, :, None, :]).sum(-1) + Cc, pb, Rg, p)
-            qc = pb.project(xc, fa, fb)  # (T, C, 2)
+            qc = pb.project(_global(_apply(Wc, x0c, Rn, cn), pb, Rg, p), fa, fb)  # (T, C, 2)
             mc = torch.nn.functional.grid_sample(pb.soft, (qc.detach() / pb.S * 2.0 - 1.0)[:, None], mode="bilinear",
                                                  padding_mode="zeros", align_corners=False)[:, 0, 0]
             # gradient per point: ds (0.5 - mask) along its outward normal (the loss value itself is a surrogate)

@@ -283,10 +283,11 @@ def test_outline_points_lie_on_the_outer_outline_and_point_out() -> None:
     pb = _Problem(v, f, x, _Masks.of(masks), replace(QUICK, w_boundary=1.0), seed=0)
     xn = pb.x0.double().numpy()
     covered = pb.render(xn)
-    vi, vj, s, nrm, ds = _outline_points(pb, xn, covered, 1.0)
+    uv_all = pb.refit(xn) * pb.a + pb.b
+    _, x0, nrm, ds = (t.numpy() for t in _outline_points(pb, xn, uv_all, covered, 1.0))
     keep = ds[0] > 0
-    uv = pb._camera_pixels(xn[0]) * pb.a + pb.b
-    pts = (1 - s[0, keep, None]) * uv[vi[0, keep]] + s[0, keep, None] * uv[vj[0, keep]]
+    uv = uv_all[0]
+    pts = pb.project(torch.as_tensor(x0[0, keep], dtype=torch.float64)).numpy()
     centre = uv.mean(axis=0)
     # The bar's outline is a rectangle: every point is near its border, its normal points away from the centre,
     # and the points' spacing adds up to about the rectangle's perimeter.
@@ -306,8 +307,7 @@ def test_framing_is_the_refit_and_carries_the_gradient(scene) -> None:
     cond, faces, seq, masks = scene["cond"], scene["faces"], scene["seq"], scene["masks"]
     pb = _Problem(cond, faces, seq, _Masks.of(masks), QUICK, seed=0)
     x = pb.x0.double()
-    pb.refit(x.numpy())
-    et, en = pb.extremes(x.numpy())
+    et, en = pb.extremes(pb.refit(x.numpy()))
     pts = x[torch.as_tensor(et), torch.as_tensor(en)].clone().requires_grad_(True)
     a, b = pb.framing(pb.camera_pixels(pts))
     np.testing.assert_allclose(float(a.detach()), pb.a, rtol=1e-9)
