@@ -87,6 +87,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=1, help="refine with seeds 0 … N-1 (means over seeds)")
     ap.add_argument("--restarts", type=int, default=1,
                     help="the job's step (refine_for_job from the static mesh): best of N sample seeds")
+    ap.add_argument("--job", action="store_true",
+                    help="the job's step (refine_for_job from the static mesh), as a pipeline job runs the mode: "
+                         "`full` keeps the best of several refinements (worker.refine.full_runs)")
     ap.add_argument("--articulate", action="store_true",
                     help="with --image: the job's step with the part search first (worker/pose_search.py)")
     ap.add_argument("--start", default="static", choices=["static", "truth"],
@@ -125,8 +128,9 @@ def main() -> None:
         per_seed = []
         for seed in range(a.seeds):
             t0 = time.perf_counter()
-            if a.restarts > 1 or a.articulate:
-                job = refine_for_job(wv, wf, start, masks, iou_fn, cfg, "static" if a.start == "static" else "model",
+            if a.restarts > 1 or a.articulate or a.job:
+                job = refine_for_job(wv, wf, start, masks, iou_fn, a.mode if a.job and not over else cfg,
+                                     "static" if a.start == "static" else "model",
                                      seed=seed, restarts=a.restarts,
                                      articulate=a.articulate)
                 frames = start if job.frames is None else job.frames

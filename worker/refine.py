@@ -719,6 +719,26 @@ def settings(mode: str, **overrides: Any) -> RefineSettings:
 
 
 # ------------------------------------------------------------------------------------ the job's step
+#: ``full``'s second refinement on a video: ``full``'s last level (128 nodes, 2,000 samples, 120 iterations) with the
+#: framing gradient of ``fast``, started from a ``fast`` result (no coarse passes, no rigid stage).
+POLISH = replace(MODES["full"], coarse=(), iters_global=0, frame_grad=True)
+
+
+def full_runs(chosen: str, auto: bool) -> list[tuple[str, int]]:
+    """The (start, seed offset) pairs ``full`` refines from on a video (no part search). Each is refined by
+    ``fast`` and then by :data:`POLISH` from that result; the job keeps the highest mean IoU of all of them.
+
+    The first pair is the ``fast`` job's own refinement, so ``full`` never ends below ``fast``; the second is
+    the other start (``auto``) or the same start with the next seed (a start the user chose). Why (session 26,
+    docs/refine.md): from a far pose the minimum a refinement ends in changes with the start, the samples and
+    the settings (dev flamingo from the model: 0.64-0.78 over three seeds of ``fast``), and ``full``'s settings
+    alone, which fit masks rendered from the truth best, ended below ``fast`` on the dev videos (0.835 against
+    0.859).
+    """
+    other = "static" if chosen == "model" else "model"
+    return [(chosen, 0), (other, 0) if auto else (chosen, 1)]
+
+
 @dataclass
 class JobRefinement:
     """What the pipeline's ``refine`` stage decided: the sequence to use (None: keep the model's) and a report."""
@@ -806,22 +826,37 @@ def refine_for_job(
         art_report["start_iou"] = {k: max(r[2]["iou"].values()) for k, r in runs.items()}
         art_report["seconds"] = round(sum(r[2]["seconds"] for r in runs.values()), 3)
         iterations = sum(r[3] for r in runs.values())
-    runs_n = n + 1 if articulate else n  # articulate: the unsearched start's refinement comes last
+    cfg = MODES[mode] if isinstance(mode, str) else mode
+    searched = after_search(cfg) if articulate else cfg
+    starts_of = {"model": np.asarray(model_seq, dtype=np.float64), "static": static}
+    # (settings name, settings, start name, start, seed) of every refinement the kept result is chosen from
+    name = mode if isinstance(mode, str) else "custom"
+    # each item: start name, start, seed, then the settings applied one after the other (every result a candidate)
+    plan = [(chosen, init, seed + k, [(name, searched)]) for k in range(n)]
+    if mode == "full" and not articulate:
+        plan = [(st, starts_of[st], seed + k, [("fast", MODES["fast"]), ("polish", POLISH)])
+                for st, k in full_runs(chosen, start == "auto")]
+    stages = sum(len(item[3]) for item in plan)
+    runs_n = stages + 1 if articulate else stages  # articulate: the unsearched start's comes last
 
     def part_of(k: int) -> Any:
         return None if progress is None else (
             lambda f: progress(share + (1.0 - share - tail) * (k + f) / runs_n))
 
-    res, iou_after, restart_iou = None, None, []
-    cfg = MODES[mode] if isinstance(mode, str) else mode
-    searched = after_search(cfg) if articulate else cfg
-    for k in range(n):
-        r = refine_sequence(rest, faces, init, masks, searched, seed=seed + k, progress=part_of(k), anchor=anchor)
-        iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
-        restart_iou.append(round(float(iou_r.mean()), 4))
-        iterations += r.iterations
-        if iou_after is None or iou_r.mean() > iou_after.mean():
-            res, iou_after = r, iou_r
+    res, iou_after, restart_iou, runs = None, None, [], []
+    for start_k, x, seed_k, chain in plan:
+        for name_j, settings_j in chain:
+            t_run = time.perf_counter()
+            r = refine_sequence(rest, faces, x, masks, settings_j, seed=seed_k, progress=part_of(len(runs)),
+                                anchor=anchor)
+            x = r.frames
+            iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
+            runs.append({"settings": name_j, "start": start_k, "seed": seed_k, "iou": round(float(iou_r.mean()), 4),
+                         "seconds": round(time.perf_counter() - t_run, 3)})
+            iterations += r.iterations
+            if iou_after is None or iou_r.mean() > iou_after.mean():
+                res, iou_after, chosen = r, iou_r, start_k
+        restart_iou.append(runs[-1]["iou"])
     assert res is not None and iou_after is not None
     if art_report is not None:  # the plain refinement of the unsearched start, as without the search
         r = refine_sequence(rest, faces, unsearched, masks, mode, seed=seed, progress=part_of(n))
@@ -861,8 +896,9 @@ def refine_for_job(
         "start": chosen,
         "used": used,
         "iterations": iterations,
-        "restarts": n,
+        "restarts": len(plan),
         "restart_iou": restart_iou,
+        "runs": runs,
         "seconds": round(time.perf_counter() - t0, 3),
         "silhouette_iou_before": _per_frame(iou_model),
         "silhouette_iou_after": _per_frame(iou_after),
