@@ -829,7 +829,6 @@ def refine_for_job(
     cfg = MODES[mode] if isinstance(mode, str) else mode
     searched = after_search(cfg) if articulate else cfg
     starts_of = {"model": np.asarray(model_seq, dtype=np.float64), "static": static}
-    # (settings name, settings, start name, start, seed) of every refinement the kept result is chosen from
     name = mode if isinstance(mode, str) else "custom"
     # each item: start name, start, seed, then the settings applied one after the other (every result a candidate)
     plan = [(chosen, init, seed + k, [(name, searched)]) for k in range(n)]
@@ -859,7 +858,7 @@ def refine_for_job(
         restart_iou.append(runs[-1]["iou"])
     assert res is not None and iou_after is not None
     if art_report is not None:  # the plain refinement of the unsearched start, as without the search
-        r = refine_sequence(rest, faces, unsearched, masks, mode, seed=seed, progress=part_of(n))
+        r = refine_sequence(rest, faces, unsearched, masks, mode, seed=seed, progress=part_of(stages))
         iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
         art_report["iou"]["unsearched"] = round(float(iou_r.mean()), 4)
         iterations += r.iterations
