@@ -793,7 +793,8 @@ def refine_for_job(
     iou_static = np.asarray(iou_fn(static), dtype=np.float64)
     better = "static" if iou_static.mean() > iou_model.mean() else "model"
     chosen = better if start == "auto" else start
-    init = static if chosen == "static" else np.asarray(model_seq, dtype=np.float64)
+    starts_of = {"model": np.asarray(model_seq, dtype=np.float64), "static": static}
+    init = starts_of[chosen]
     rest = np.asarray(cond if rest is None else rest, dtype=np.float64)
     n = max(1, int(restarts))
     share, tail = 0.0, 0.0  # of the progress bar: the part search before the restarts, the polish after
@@ -813,8 +814,7 @@ def refine_for_job(
         share, tail = 0.4, 0.15
         # From both starts when the choice is automatic: the search is greedy, so where it ends depends on
         # where it begins, and the two starts often fit about as badly (dev robot: 0.25 and 0.24).
-        starts = {"model": np.asarray(model_seq, dtype=np.float64), "static": static} if start == "auto" else {
-            chosen: init}
+        starts = starts_of if start == "auto" else {chosen: init}
         runs = {}
         for i, (name, x) in enumerate(starts.items()):
             a, b = share * i / len(starts), share * (i + 1) / len(starts)
@@ -828,7 +828,6 @@ def refine_for_job(
         iterations = sum(r[3] for r in runs.values())
     cfg = MODES[mode] if isinstance(mode, str) else mode
     searched = after_search(cfg) if articulate else cfg
-    starts_of = {"model": np.asarray(model_seq, dtype=np.float64), "static": static}
     name = mode if isinstance(mode, str) else "custom"
     # each item: start name, start, seed, then the settings applied one after the other (every result a candidate)
     plan = [(chosen, init, seed + k, [(name, searched)]) for k in range(n)]
