@@ -269,6 +269,42 @@ def webp_texture_required() -> bytes:
     return w.glb()
 
 
+def skinned_animated() -> bytes:
+    """A grid skinned to two joints (the second bent 30° in the shown pose), with a default-weighted morph
+    target and two animations (joint rotation, morph weights), as character files come: everything the
+    export drops or replaces (skin, joints and weights, targets, animations) sits in the buffer."""
+    w = AssetWriter()
+    v, f, uv = grid_surface(6, seam=True)
+    prim = w.primitive(v, f, uvs=uv, material=w.material((1.0, 1.0, 1.0, 1.0), textured=True))
+    joints = np.zeros((len(v), 4), np.uint8)
+    joints[:, 0] = v[:, 1] > 0  # the upper half follows the second joint, the rest the first
+    weights = np.zeros((len(v), 4), np.float32)
+    weights[:, 0] = 1.0
+    prim["attributes"]["JOINTS_0"] = w.bin.add_accessor(joints, "VEC4", target=ARRAY_BUFFER)
+    prim["attributes"]["WEIGHTS_0"] = w.bin.add_accessor(weights, "VEC4", target=ARRAY_BUFFER)
+    bump = np.zeros_like(v)
+    bump[:, 2] = 0.05 * np.cos(4 * v[:, 0])
+    prim["targets"] = [{"POSITION": w.bin.add_accessor(bump, "VEC3", with_bounds=True, target=ARRAY_BUFFER)}]
+    mesh = w.mesh([prim])
+    w.doc["meshes"][mesh]["weights"] = [0.5]
+    tip = w.node(root=False, translation=[0.0, 0.0, 0.0], rotation=quat((1, 0, 0), 30))
+    root = w.node(children=[tip])
+    skinned = w.node(mesh=mesh, skin=0)
+    ibm = np.tile(np.eye(4, dtype=np.float32).reshape(1, 16), (2, 1))  # joints bound at the origin
+    w.doc["skins"] = [{"joints": [root, tip], "inverseBindMatrices": w.bin.add_accessor(ibm, "MAT4")}]
+    t = np.array([0.0, 0.5, 1.0], np.float32)
+    rot = np.array([quat((1, 0, 0), a) for a in (0, 30, 60)], np.float32)
+    w.doc["animations"] = [
+        {"name": "bend", "channels": [{"sampler": 0, "target": {"node": tip, "path": "rotation"}}],
+         "samplers": [{"input": w.bin.add_accessor(t[:, None], "SCALAR", with_bounds=True),
+                       "output": w.bin.add_accessor(rot, "VEC4")}]},
+        {"name": "breathe", "channels": [{"sampler": 0, "target": {"node": skinned, "path": "weights"}}],
+         "samplers": [{"input": w.bin.add_accessor(t[:, None], "SCALAR", with_bounds=True),
+                       "output": w.bin.add_accessor(np.array([[0.0], [1.0], [0.0]], np.float32), "SCALAR")}]},
+    ]
+    return w.glb()
+
+
 def _fixture(name: str):
     """A committed file of tests/data as a builder (the meshopt fixtures are written by reference encoders)."""
     path = Path(__file__).resolve().parent / "data" / name
@@ -283,6 +319,7 @@ GOOD_CASES = {
     "embedded.gltf": embedded_gltf,
     "draco_compressed.glb": draco_compressed,
     "webp_texture_required.glb": webp_texture_required,
+    "skinned_animated.glb": skinned_animated,
     "meshopt_gltfpack.glb": _fixture("meshopt/gltfpack.glb"),
     "meshopt_gltf_transform.glb": _fixture("meshopt/gltf_transform.glb"),
 }

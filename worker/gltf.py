@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import base64
 import binascii
+import io
 import json
-import shutil
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +25,7 @@ import numpy as np
 from worker import draco, meshopt
 from worker.errors import InvalidMesh, MeshTooLarge
 from worker.gltf_common import COMPONENT_DTYPES, TYPE_SIZES, accessor_bounds
+from worker.gltf_prune import Compaction
 from worker.gltf_schema import check_structure
 
 GLB_MAGIC = b"glTF"
@@ -504,29 +505,47 @@ class BinaryBuilder:
         return b"".join(self.parts)
 
 
-def write_glb_file(path: str | Path, doc_json: dict[str, Any], builder: BinaryBuilder) -> int:
+def write_glb_file(path: str | Path, doc_json: dict[str, Any], builder: BinaryBuilder,
+                   compaction: Compaction | None = None) -> int:
     """Write ``doc_json`` and ``builder``'s buffer as a GLB file at ``path`` without joining the buffer
     in memory (a spooled buffer is copied from its file in blocks); returns the file's size in bytes.
 
-    The buffer entry of ``doc_json`` (``buffers[0].byteLength``) must already be set.
+    ``compaction`` (:func:`worker.gltf_prune.compact` of ``doc_json``): write only its byte ranges of the
+    buffer, at their new offsets. The buffer entry of ``doc_json`` (``buffers[0].byteLength``) must already
+    be set, to the compacted size where there is a compaction.
     """
     raw = json.dumps(doc_json, separators=(",", ":"), allow_nan=False).encode("utf-8")
     raw += b" " * (-len(raw) % 4)
-    size = builder.size
+    size = builder.size if compaction is None else compaction.size
     pad = -size % 4
     total = 12 + 8 + len(raw) + (8 + size + pad if size else 0)
+    ranges = ((0, builder.size, 0),) if compaction is None else compaction.ranges
     with open(path, "wb") as f:
         f.write(struct.pack("<4sII", GLB_MAGIC, 2, total))
         f.write(struct.pack("<II", len(raw), CHUNK_JSON) + raw)
         if size:
             f.write(struct.pack("<II", size + pad, CHUNK_BIN))
+            source: BinaryIO
             if builder.spool is not None:
                 builder.spool.flush()
-                builder.spool.seek(0)
-                shutil.copyfileobj(builder.spool, f, 1 << 20)
+                source = builder.spool
             else:
-                for part in builder.parts:
-                    f.write(part)
-            f.write(b"\x00" * pad)
+                source = io.BytesIO(b"".join(builder.parts))
+            written = 0
+            for old, length, new in ranges:
+                f.write(b"\x00" * (new - written))
+                source.seek(old)
+                _copy_exactly(source, f, length)
+                written = new + length
+            f.write(b"\x00" * (size - written + pad))
     return total
+
+
+def _copy_exactly(src: BinaryIO, dst: BinaryIO, length: int, block: int = 1 << 20) -> None:
+    while length > 0:
+        chunk = src.read(min(block, length))
+        if not chunk:
+            raise OSError("the spooled buffer ended early")
+        dst.write(chunk)
+        length -= len(chunk)
 

@@ -34,6 +34,7 @@ from worker.gltf import (
     trs_matrix,
     write_glb_file,
 )
+from worker.gltf_prune import compact
 
 #: Default cap on the vertices of an input mesh (before welding); the pipeline decimates above its budget.
 DEFAULT_MAX_VERTICES = 500_000
@@ -463,7 +464,8 @@ class GlbRewrite:
 def rewrite_glb(source: Mesh, out: str | Path) -> Iterator[GlbRewrite]:
     """Rewrite ``source``'s glTF into a GLB at ``out``: yields the document (animations and skins
     dropped, meshes unshared per node) over one merged buffer spooled to a temporary file; on a clean
-    exit the GLB is written beside ``out`` and renamed over it (nothing is left on an error)."""
+    exit the GLB is written beside ``out`` and renamed over it (nothing is left on an error), without the
+    accessors and bytes nothing references any more (:func:`worker.gltf_prune.compact`)."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     doc = copy.deepcopy(source.document.json)
@@ -473,10 +475,13 @@ def rewrite_glb(source: Mesh, out: str | Path) -> Iterator[GlbRewrite]:
         _drop_skins(doc, source.instances)
         rw = GlbRewrite(out, doc, builder, _unshare_meshes(doc, source.instances))
         yield rw
-        doc["buffers"] = [{"byteLength": builder.size + (-builder.size % 4)}]
+        # What the dropped animations, skins and replaced attributes used is not written (worker/gltf_prune.py).
+        plan = compact(doc, builder.size)
+        size = builder.size if plan is None else plan.size
+        doc["buffers"] = [{"byteLength": size + (-size % 4)}]
         doc.setdefault("asset", {})["generator"] = "rdmesh"
         tmp = out.with_name(out.name + ".tmp")
-        rw.size = write_glb_file(tmp, doc, builder)
+        rw.size = write_glb_file(tmp, doc, builder, plan)
     tmp.replace(out)
 
 

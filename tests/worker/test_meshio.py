@@ -156,6 +156,12 @@ def test_validator_accepts_every_export(gltf_validator, tmp_path: Path) -> None:
     reports = gltf_validator.validate(*files)
     bad = [(r["file"], [m for m in r["messages"] if m["severity"] == 0]) for r in reports if r["errors"] != 0]
     assert not bad, bad
+    # and no export holds data nothing uses (worker/gltf_prune.py): the skinned case's skin and clips were
+    # 9 unused accessors before
+    inputs = {str(tmp_path / name) for name in GOOD_CASES}
+    unused = [(r["file"], m["pointer"]) for r in reports if r["file"] not in inputs for m in r["messages"] if m["code"] == "UNUSED_OBJECT" and m["pointer"].startswith(
+                  ("/accessors", "/bufferViews"))]
+    assert not unused, unused
     assert len(reports) >= 4 * 2 + len(GOOD_CASES) * 3 or not DEV_DIR.is_dir()
 
 
