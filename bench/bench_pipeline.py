@@ -5,10 +5,11 @@ and a ~100k-vertex mesh through the proxy (≤ 20 s, ≤ 3 GB peak RSS, measured
 Uses the bundled weights when present, else an untrained model of the same architecture (the
 timings do not depend on the weights' values; the script says which it used).
 
-    python bench/bench_pipeline.py [--runs 3] [--skip-large] [--weights FILE]
+    python bench/bench_pipeline.py [--runs 3] [--skip-large] [--weights FILE] [--refine off|fast|full]
 
 ``--weights`` times another bundle (for example a ``base`` one from tools/train_gpu.sh) instead of the
-bundled small model; its preset travels in the file.
+bundled small model; its preset travels in the file. ``--refine`` times the jobs with that refinement
+(the default is the job's default, ``off``).
 """
 
 from __future__ import annotations
@@ -79,7 +80,7 @@ def make_runner(weights: str | None = None):
     return ModelRunner.untrained("small"), "UNTRAINED weights"
 
 
-def run_case(mesh: Path, video: Path, runs: int, weights: str | None = None) -> dict:
+def run_case(mesh: Path, video: Path, runs: int, weights: str | None = None, refine: str = "off") -> dict:
     import torch
 
     from worker.params import AnimateParams
@@ -91,7 +92,7 @@ def run_case(mesh: Path, video: Path, runs: int, weights: str | None = None) -> 
     totals, splits = [], []
     for i in range(runs + 1):  # the first run warms caches (numba, allocator) and is not counted
         t0 = time.perf_counter()
-        res = animate(mesh, video, AnimateParams(seed=i), out, runner=runner)
+        res = animate(mesh, video, AnimateParams(seed=i, refine=refine), out, runner=runner)
         dt = time.perf_counter() - t0
         if i:
             totals.append(dt)
@@ -115,11 +116,12 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--skip-large", action="store_true")
     ap.add_argument("--weights", help="a bundle to time instead of the bundled small model")
+    ap.add_argument("--refine", default="off", choices=["off", "fast", "full"])
     ap.add_argument("--case", help=argparse.SUPPRESS)  # child-process mode: "mesh,video"
     args = ap.parse_args()
     if args.case:
         mesh, video = args.case.split(",")
-        print(json.dumps(run_case(Path(mesh), Path(video), args.runs, args.weights)))
+        print(json.dumps(run_case(Path(mesh), Path(video), args.runs, args.weights, args.refine)))
         return
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
@@ -130,7 +132,8 @@ def main() -> None:
             mesh, video = make_inputs(tmp, nv)
             # each case in a fresh process, so peak RSS is that case's own
             proc = subprocess.run(
-                [sys.executable, __file__, "--runs", str(args.runs), "--case", f"{mesh},{video}"]
+                [sys.executable, __file__, "--runs", str(args.runs), "--case", f"{mesh},{video}",
+                 "--refine", args.refine]
                 + (["--weights", args.weights] if args.weights else []),
                 capture_output=True,
                 text=True,
@@ -138,7 +141,8 @@ def main() -> None:
             )
             r = json.loads(proc.stdout.strip().splitlines()[-1])
             print(f"{name}: {r['vertices']:,} welded vertices" + (f", proxy {r['proxy']:,}" if r["proxy"] else ""))
-            print(f"  {r['weights']}; median of {len(r['runs_s'])} runs: {r['median_s']:.2f} s (budget {budget_s} s)")
+            print(f"  {r['weights']}, refine {args.refine}; median of {len(r['runs_s'])} runs: {r['median_s']:.2f} s"
+                  f" (budget {budget_s} s)")
             print("  runs: " + ", ".join(f"{x:.2f}" for x in r["runs_s"]))
             print("  per stage (median s): " + ", ".join(f"{k} {v:.3f}" for k, v in r["split_s"].items()))
             gb = f" (budget {budget_gb} GB)" if budget_gb else ""
