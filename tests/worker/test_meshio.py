@@ -159,8 +159,8 @@ def test_validator_accepts_every_export(gltf_validator, tmp_path: Path) -> None:
     # and no export holds data nothing uses (worker/gltf_prune.py): the skinned case's skin and clips were
     # 9 unused accessors before
     inputs = {str(tmp_path / name) for name in GOOD_CASES}
-    unused = [(r["file"], m["pointer"]) for r in reports if r["file"] not in inputs for m in r["messages"] if m["code"] == "UNUSED_OBJECT" and m["pointer"].startswith(
-                  ("/accessors", "/bufferViews"))]
+    unused = [(r["file"], m["pointer"]) for r in reports if r["file"] not in inputs for m in r["messages"]
+              if m["code"] == "UNUSED_OBJECT" and m["pointer"].startswith(("/accessors", "/bufferViews"))]
     assert not unused, unused
     assert len(reports) >= 4 * 2 + len(GOOD_CASES) * 3 or not DEV_DIR.is_dir()
 
