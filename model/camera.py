@@ -195,13 +195,17 @@ def fit_camera(
     if not 0.0 < fill <= 1.0:
         raise ValueError(f"fill must be in (0, 1], got {fill}")
     h, w = size
-    centre = 0.5 * (p.min(axis=0) + p.max(axis=0))
-    q = p - centre
+    # Coordinates as rows: numpy reduces the columns of a (M, 3) array about 18x slower than it copies the
+    # transpose and reduces its rows (6.6 against 0.36 ms for 320k points; session 27), and the refinement
+    # fits a camera 30 times per run.
+    q = np.ascontiguousarray(p.T)  # (3, M)
+    centre = 0.5 * (q.min(axis=1) + q.max(axis=1))
+    q -= centre[:, None]
     tan_y = math.tan(math.radians(yfov_deg) / 2.0)
     tan_x = tan_y * w / h
-    reach = np.maximum(np.abs(q[:, 0]) / (fill * tan_x), np.abs(q[:, 1]) / (fill * tan_y))
-    d = float(np.max(q[:, 2] + reach))
-    if not d > float(q[:, 2].max()):
+    reach = np.maximum(np.abs(q[0]) / (fill * tan_x), np.abs(q[1]) / (fill * tan_y))
+    d = float(np.max(q[2] + reach))
+    if not d > float(q[2].max()):
         raise ValueError("fit_camera: the sequence has no extent across the view direction")
     position = centre + np.array([0.0, 0.0, d])
     return Camera(position=position, look_at=centre, up=(0.0, 1.0, 0.0), yfov_deg=yfov_deg,
