@@ -295,6 +295,8 @@ class _Problem:
         Wp = np.concatenate([np.einsum("mb,mbk->mk", bary, W[sf]), W[verts]])  # (P, K)
         xp = np.concatenate([np.einsum("mb,tmbc->tmc", bary, x0[:, sf]), x0[:, verts]], axis=1)  # (T, P, 3)
         self.Wp = torch.as_tensor(Wp, dtype=torch.float32)
+        # Sparse copies where they are faster: each vertex blends at most cfg.blend nodes (_sparse_weights).
+        self.W_apply, self.Wp_apply = _sparse_weights(self.W), _sparse_weights(self.Wp)
         self.xp0 = torch.as_tensor(xp, dtype=torch.float32)
         l0 = np.linalg.norm(c[sub[:, 0]] - c[sub[:, 1]], axis=-1)
         self.l0 = torch.as_tensor(l0, dtype=torch.float32)
@@ -406,13 +408,40 @@ def _global(x: torch.Tensor, pb: _Problem, Rg: torch.Tensor, p: _Params) -> torc
     return torch.bmm(x - ctr, Rg.transpose(1, 2)) + ctr + shift[:, None]
 
 
-def _apply(W: torch.Tensor, x0: torch.Tensor, Rn: torch.Tensor, cn: torch.Tensor) -> torch.Tensor:
-    """Embedded deformation of points ``x0`` (T, P, 3) with weights ``W`` (P, K), the same points in every
-    frame, or (T, P, K), points of their own per frame (the outline's) -> (T, P, 3)."""
+#: From this many nodes on, the blend weights are applied as sparse matrices (session 27, the capsule of
+#: bench/bench_refine.py): ``POLISH`` (128 nodes) took 9.5-9.8 s with them against 11.3 s dense; ``fast`` (16 and
+#: 64 nodes) 6.2 s dense against 6.9 s with them from 32 nodes on (building the outline's matrix costs more than
+#: the product saves).
+SPARSE_FROM_NODES = 96
+
+
+@dataclass(frozen=True)
+class _FrameWeights:
+    """Blend weights of points of their own in every frame (the outline's): a sparse (T·C, T·K) matrix, row
+    t·C + c for point c of frame t, column t·K + k for node k in that frame."""
+
+    m: torch.Tensor
+    points: int  # C
+
+
+def _sparse_weights(W: torch.Tensor) -> torch.Tensor:
+    """Dense (P, K) weights, or a sparse copy of them where :data:`SPARSE_FROM_NODES` says it is faster."""
+    return W.to_sparse().coalesce() if W.shape[1] >= SPARSE_FROM_NODES else W
+
+
+def _apply(W: Any, x0: torch.Tensor, Rn: torch.Tensor, cn: torch.Tensor) -> torch.Tensor:
+    """Embedded deformation of points ``x0`` (T, P, 3) with weights ``W``: (P, K) dense or sparse, the same
+    points in every frame; (T, P, K) dense or :class:`_FrameWeights`, points of their own per frame -> (T, P, 3)."""
     T, K = Rn.shape[:2]
-    # One (batched) product of the weights with each node's [R | c] (T, K, 12), then R x per point: 25 % less
-    # time forward and backward than a product per part and an elementwise multiply-and-sum (session 27).
-    B = torch.matmul(W, torch.cat([Rn.reshape(T, K, 9), cn], dim=-1))  # (T, P, 12)
+    # One product of the weights with each node's [R | c] (T, K, 12), then R x per point: 25 % less time forward
+    # and backward than a product per part and an elementwise multiply-and-sum (session 27).
+    A = torch.cat([Rn.reshape(T, K, 9), cn], dim=-1)
+    if isinstance(W, _FrameWeights):
+        B = torch.sparse.mm(W.m, A.reshape(T * K, 12)).reshape(T, W.points, 12)
+    elif W.is_sparse:
+        B = torch.sparse.mm(W, A.permute(1, 0, 2).reshape(K, T * 12)).reshape(-1, T, 12).permute(1, 0, 2)
+    else:
+        B = torch.matmul(W, A)  # (T, P, 12)
     return torch.einsum("tpij,tpj->tpi", B[..., :9].reshape(T, -1, 3, 3), x0) + B[..., 9:]
 
 
@@ -432,7 +461,7 @@ def _points_at(pb: _Problem, p: _Params, t: torch.Tensor, n: torch.Tensor, Rn: t
 def _all_vertices(pb: _Problem, p: _Params) -> torch.Tensor:
     """Every vertex (T, N, 3), normalised units (call under no_grad)."""
     Rn, cn, Rg, _ = _node_transforms(pb, p)
-    return _global(_apply(pb.W, pb.x0, Rn, cn), pb, Rg, p)
+    return _global(_apply(pb.W_apply, pb.x0, Rn, cn), pb, Rg, p)
 
 
 def _coverage_targets(pb: _Problem, q: np.ndarray, covered: np.ndarray) -> tuple | None:
@@ -473,7 +502,8 @@ def _edge_faces(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _outline_points(pb: Any, x: np.ndarray, uv: np.ndarray, covered: np.ndarray, step: float) -> tuple | None:
     """Points on the outer outline of each frame of ``x`` (T, N, 3, normalised) as ``pb`` sees it, ``uv``
-    (T, N, 2) its framed pixels and ``covered`` (T, S, S) its render -> (blend weights (T, C, K), positions on
+    (T, N, 2) its framed pixels and ``covered`` (T, S, S) its render -> (blend weights (T, C, K), or
+    :class:`_FrameWeights` from :data:`SPARSE_FROM_NODES` nodes on; positions on
     the start sequence (T, C, 3), outward normals (T, C, 2), lengths ds (T, C)), padded per frame with ds = 0, or
     None. A point lies at ``(1 - s) x_i + s x_j`` on a contour edge (one face towards the camera and one away,
     or a border edge), every ``step`` framed pixels, and is kept where exactly one side of the edge (0.75 px
@@ -537,7 +567,19 @@ def _outline_points(pb: Any, x: np.ndarray, uv: np.ndarray, covered: np.ndarray,
         return torch.as_tensor(out)
 
     oi, oj, s = pad(vi), pad(vj), pad(sv).float()[..., None]
-    W = (1 - s) * pb.W[oi] + s * pb.W[oj]  # (T, C, K) blend weights of the points
+    K = pb.W.shape[1]
+    if K >= SPARSE_FROM_NODES:  # the nonzero weights of the two vertices, row t·C + slot, column t·K + node
+        rows = torch.as_tensor(t_all * C + slot)
+        cols, vals = [], []
+        for v, share in ((vi, 1 - sv), (vj, sv)):
+            nz = pb.W[torch.as_tensor(v)]  # (n, K)
+            r, k = torch.nonzero(nz, as_tuple=True)
+            cols.append(torch.stack([rows[r], torch.as_tensor(t_all)[r] * K + k]))
+            vals.append(nz[r, k] * torch.as_tensor(share, dtype=torch.float32)[r])
+        m = torch.sparse_coo_tensor(torch.cat(cols, 1), torch.cat(vals), (T * C, T * K), check_invariants=True)
+        W: Any = _FrameWeights(m.coalesce(), C)
+    else:
+        W = (1 - s) * pb.W[oi] + s * pb.W[oj]  # (T, C, K) blend weights of the points
     tix = torch.arange(T)[:, None]
     x0 = (1 - s) * pb.x0[tix, oi] + s * pb.x0[tix, oj]  # (T, C, 3) on the start sequence
     return W, x0, pad(nrm).float(), pad(ds).float()
@@ -636,7 +678,7 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
                     et, en = torch.as_tensor(et), torch.as_tensor(en)
                 covered = pb.render(x_all)
         Rn, cn, Rg, nodes = _node_transforms(pb, p)
-        xp = _global(_apply(pb.Wp, pb.xp0, Rn, cn), pb, Rg, p)  # (T, P, 3)
+        xp = _global(_apply(pb.Wp_apply, pb.xp0, Rn, cn), pb, Rg, p)  # (T, P, 3)
         fa = fb = None
         if cfg.frame_grad:
             xe = _points_at(pb, p, et, en, Rn, cn, Rg)  # (4, 3)

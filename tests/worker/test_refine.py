@@ -351,3 +351,47 @@ def test_edge_faces_of_an_open_mesh() -> None:
     edges, ef = _edge_faces(np.array([[0, 1, 2], [0, 2, 3]]))
     by_edge = {tuple(e): tuple(sorted(f)) for e, f in zip(edges.tolist(), ef.tolist(), strict=True)}
     assert by_edge == {(0, 1): (-1, 0), (1, 2): (-1, 0), (0, 2): (0, 1), (2, 3): (-1, 1), (0, 3): (-1, 1)}
+
+
+def test_sparse_blend_weights_deform_as_the_dense_ones() -> None:
+    """The sparse paths of the embedded deformation (shared points, and points of their own per frame) give
+    the dense product's positions."""
+    import torch
+
+    from worker.refine import _apply, _FrameWeights, _rodrigues
+
+    g = torch.Generator().manual_seed(0)
+    T, P, K = 5, 40, 128
+    W = torch.rand(P, K, generator=g) * (torch.rand(P, K, generator=g) < 0.05)
+    W[:, 0] += 1e-3
+    W /= W.sum(1, keepdim=True)
+    Rn = _rodrigues(0.3 * torch.randn(T, K, 3, generator=g))
+    cn = torch.randn(T, K, 3, generator=g)
+    x0 = torch.randn(T, P, 3, generator=g)
+    dense = _apply(W, x0, Rn, cn)
+    torch.testing.assert_close(_apply(W.to_sparse().coalesce(), x0, Rn, cn), dense)
+    Wt = W[torch.randperm(P, generator=g)][None].repeat(T, 1, 1)  # (T, P, K): other weights per frame
+    Wt[1] = W
+    rows = torch.arange(T * P).repeat_interleave(K).reshape(T, P, K)
+    cols = (torch.arange(T)[:, None, None] * K + torch.arange(K)).expand(T, P, K)
+    m = torch.sparse_coo_tensor(torch.stack([rows.reshape(-1), cols.reshape(-1)]), Wt.reshape(-1), (T * P, T * K),
+                                check_invariants=True)
+    torch.testing.assert_close(_apply(_FrameWeights(m.coalesce(), P), x0, Rn, cn), _apply(Wt, x0, Rn, cn))
+
+
+def test_the_sparse_path_refines_as_the_dense_one(scene, monkeypatch) -> None:
+    """A level of 128 nodes (sparse blend weights, the outline's included) ends where the same level with dense
+    weights does, to float rounding over its iterations; both are deterministic."""
+    import worker.refine as refine
+
+    cond, faces, masks = scene["cond"], scene["faces"], scene["masks"]
+    static = np.repeat(cond[None], T, axis=0)
+    cfg = settings("full", samples=400, edge_subset=300, iters_global=0, iters=12, coarse=(), max_seconds=None)
+    assert cfg.nodes >= refine.SPARSE_FROM_NODES and cfg.w_boundary > 0
+    sparse = refine_sequence(cond, faces, static, masks, cfg, seed=1)
+    np.testing.assert_array_equal(sparse.frames, refine_sequence(cond, faces, static, masks, cfg, seed=1).frames)
+    monkeypatch.setattr(refine, "SPARSE_FROM_NODES", 10**9)
+    dense = refine_sequence(cond, faces, static, masks, cfg, seed=1)
+    scale = np.abs(cond).max()
+    assert np.abs(sparse.frames - dense.frames).max() <= 1e-4 * scale
+    assert np.abs(sparse.frames - static).max() > 1e-2 * scale  # and it moved
