@@ -198,9 +198,9 @@ def fit_camera(
     # Coordinates as rows: numpy reduces the columns of a (M, 3) array about 18x slower than it copies the
     # transpose and reduces its rows (6.6 against 0.36 ms for 320k points; session 27), and the refinement
     # fits a camera 30 times per run.
-    q = np.ascontiguousarray(p.T)  # (3, M)
-    centre = 0.5 * (q.min(axis=1) + q.max(axis=1))
-    q -= centre[:, None]
+    rows = np.ascontiguousarray(p.T)  # (3, M)
+    centre = 0.5 * (rows.min(axis=1) + rows.max(axis=1))
+    q = rows - centre[:, None]
     tan_y = math.tan(math.radians(yfov_deg) / 2.0)
     tan_x = tan_y * w / h
     reach = np.maximum(np.abs(q[0]) / (fill * tan_x), np.abs(q[1]) / (fill * tan_y))

@@ -98,6 +98,8 @@ class RefineSettings:
     # shift of the whole sequence: moving every frame moves the union box with it, so the framed image did not
     # change and the fit kept a fixed offset (the dev fox: 3 px sideways, IoU 0.61 with the outline term on).
     frame_grad: bool = False
+    # Return each level's best state at a refit rather than its last (session 27, ``_refine_level``).
+    keep_best: bool = True
 
 
 #: After the restarts of a part-searched frame (``articulate``): up to this many rounds of a search from the
@@ -664,6 +666,10 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
     tgt = None
     outline = None
     it = 0
+    # The best fit seen at a refit. Between refits the framing follows the four extreme points of the last one,
+    # and when other points become the extremes the next refit can frame the subject otherwise: on the dev
+    # flamingo a level rose to IoU 0.78 and ended at 0.38 (session 27). The level returns the best refit state.
+    best: tuple[float, dict[str, torch.Tensor] | None] = (-1.0, None)
     for it in range(total):
         if it == cfg.iters_global:  # second stage: the nodes move too
             opt.param_groups[3]["lr"] = cfg.lr_rot
@@ -677,6 +683,9 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
                     et, en = pb.extremes(uv)
                     et, en = torch.as_tensor(et), torch.as_tensor(en)
                 covered = pb.render(x_all)
+                iou_now = float(_iou(covered, pb.fg).mean()) if cfg.keep_best else -1.0
+                if iou_now > best[0]:
+                    best = (iou_now, {k: v.detach().clone() for k, v in p.state_dict().items()})
         Rn, cn, Rg, nodes = _node_transforms(pb, p)
         xp = _global(_apply(pb.Wp_apply, pb.xp0, Rn, cn), pb, Rg, p)  # (T, P, 3)
         fa = fb = None
@@ -747,6 +756,12 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
         xn = _all_vertices(pb, p).double().numpy()
     pb.refit(xn)
     iou_end = _iou(pb.render(xn), pb.fg)
+    if best[1] is not None and best[0] > iou_end.mean():
+        p.load_state_dict(best[1])
+        with torch.no_grad():
+            xn = _all_vertices(pb, p).double().numpy()
+        pb.refit(xn)
+        iou_end = _iou(pb.render(xn), pb.fg)
     frames = xn * pb.scale + pb.centre
     return RefineResult(frames=frames, iou_start=iou_start, iou_end=iou_end, iterations=it + 1,
                         seconds=time.perf_counter() - t_start, losses=losses)

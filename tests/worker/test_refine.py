@@ -294,8 +294,10 @@ def test_outline_term_holds_the_truth(scene) -> None:
     """From the true sequence the silhouette terms drift off it (their optimum is not the truth); the outline
     term (``w_boundary``) pushes each outline point towards the mask's own 0.5 level and keeps the fit closer."""
     cond, faces, seq, masks = scene["cond"], scene["faces"], scene["seq"], scene["masks"]
-    plain = refine_sequence(cond, faces, seq, masks, replace(QUICK, w_boundary=0.0, frame_grad=False), seed=0)
-    outline = refine_sequence(cond, faces, seq, masks, replace(QUICK, w_boundary=10.0, frame_grad=False), seed=0)
+    # the last state of each run, not the best one seen (that would be the truth itself)
+    cfg = replace(QUICK, frame_grad=False, keep_best=False)
+    plain = refine_sequence(cond, faces, seq, masks, replace(cfg, w_boundary=0.0), seed=0)
+    outline = refine_sequence(cond, faces, seq, masks, replace(cfg, w_boundary=10.0), seed=0)
     a, b = _iou(plain.frames, faces, masks).mean(), _iou(outline.frames, faces, masks).mean()
     print(f"\nfrom the truth: IoU {a:.3f} without the outline term, {b:.3f} with it")
     assert b > a + 0.01 and b > 0.95, (a, b)
@@ -395,3 +397,14 @@ def test_the_sparse_path_refines_as_the_dense_one(scene, monkeypatch) -> None:
     scale = np.abs(cond).max()
     assert np.abs(sparse.frames - dense.frames).max() <= 1e-4 * scale
     assert np.abs(sparse.frames - static).max() > 1e-2 * scale  # and it moved
+
+
+def test_a_level_returns_its_best_fit_not_its_last(scene) -> None:
+    """From the truth, a level drifts off it (the test above); keeping the best state seen at a refit returns the
+    truth's fit instead, and never less than the level's start."""
+    cond, faces, seq, masks = scene["cond"], scene["faces"], scene["seq"], scene["masks"]
+    cfg = replace(QUICK, frame_grad=False, w_boundary=0.0)
+    last = refine_sequence(cond, faces, seq, masks, replace(cfg, keep_best=False), seed=0)
+    best = refine_sequence(cond, faces, seq, masks, cfg, seed=0)
+    assert last.iou_end.mean() < best.iou_end.mean() == pytest.approx(best.iou_start.mean())
+    np.testing.assert_allclose(_iou(best.frames, faces, masks), best.iou_end, atol=0.02)
