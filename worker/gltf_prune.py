@@ -122,13 +122,16 @@ def compact(doc: dict[str, Any], buffer_size: int) -> Compaction | None:
     accessors, views = doc.get("accessors", []) or [], doc.get("bufferViews", []) or []
     if any(v.get("buffer", 0) != 0 for v in views):  # the export has merged every buffer into buffer 0
         return None
-    acc_slots, n_acc = list(_accessor_slots(doc)), len(accessors)
+    # Every check before the first change, so that None leaves the document as it was.
+    acc_slots, n_acc, n_views = list(_accessor_slots(doc)), len(accessors), len(views)
     if any(not isinstance(o[k], int) or not 0 <= o[k] < n_acc for o, k in acc_slots):
         return None
-    kept_acc, dropped_acc = _renumber(accessors, acc_slots)
-    view_slots, n_views = list(_view_slots({"accessors": kept_acc, "images": doc.get("images")})), len(views)
-    if any(not isinstance(o[k], int) or not 0 <= o[k] < n_views for o, k in view_slots):
+    if any(not isinstance(o[k], int) or not 0 <= o[k] < n_views for o, k in _view_slots(doc)):
         return None
+    if any(int(v.get("byteOffset", 0)) + int(v["byteLength"]) > buffer_size for v in views):
+        return None
+    kept_acc, dropped_acc = _renumber(accessors, acc_slots)
+    view_slots = list(_view_slots({"accessors": kept_acc, "images": doc.get("images")}))
     kept_views, dropped_views = _renumber(views, view_slots)
     # Lay the kept views' byte ranges out again: overlapping or shared ranges are merged and copied once.
     spans = sorted((int(v.get("byteOffset", 0)), int(v.get("byteOffset", 0)) + int(v["byteLength"]))
@@ -139,8 +142,6 @@ def compact(doc: dict[str, Any], buffer_size: int) -> Compaction | None:
             merged[-1][1] = max(merged[-1][1], hi)
         else:
             merged.append([lo, hi])
-    if merged and merged[-1][1] > buffer_size:
-        return None
     ranges, cursor = [], 0
     for lo, hi in merged:
         start = cursor + (lo - cursor) % ALIGN

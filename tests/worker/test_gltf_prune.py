@@ -141,3 +141,14 @@ def test_a_document_with_an_unknown_extension_is_left_as_it_is() -> None:
     before = json.dumps(doc_json, sort_keys=True)
     assert compact(doc_json, len(data)) is None
     assert json.dumps(doc_json, sort_keys=True) == before
+
+
+def test_a_document_with_a_bad_reference_is_left_as_it_is() -> None:
+    """References are checked before anything is renumbered: a refusal leaves the document whole."""
+    doc_json, data = _doc_with_clutter()
+    doc_json["images"][0]["bufferView"] = 99
+    before = json.dumps(doc_json, sort_keys=True)
+    assert compact(doc_json, len(data)) is None
+    assert json.dumps(doc_json, sort_keys=True) == before
+    doc_json, data = _doc_with_clutter()
+    assert compact(doc_json, len(data) - 8) is None  # a view past the end of the buffer
