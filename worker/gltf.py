@@ -24,7 +24,7 @@ import numpy as np
 
 from worker import draco, meshopt
 from worker.errors import InvalidMesh, MeshTooLarge
-from worker.gltf_common import COMPONENT_DTYPES, TYPE_SIZES, accessor_bounds
+from worker.gltf_common import APPEARANCE_EXTENSIONS, COMPONENT_DTYPES, TYPE_SIZES, accessor_bounds
 from worker.gltf_prune import Compaction
 from worker.gltf_schema import check_structure
 
@@ -34,27 +34,6 @@ CHUNK_BIN = 0x004E4942
 
 #: Divisors of normalized integer accessors (glTF 2.0 §3.11).
 NORMALIZE_DIV = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
-#: Extensions of appearance only (textures, materials, lights): the geometry we read does not depend on
-#: them and the export keeps them verbatim, ``extensionsRequired`` included, so a file that requires one
-#: is accepted and its output requires it too. KHR_texture_basisu is not among them: the service's page
-#: (three.js without a KTX2 transcoder) could not show such a result.
-APPEARANCE_EXTENSIONS = {
-    "EXT_texture_webp",
-    "EXT_texture_avif",
-    "KHR_texture_transform",
-    "KHR_lights_punctual",
-    "KHR_materials_anisotropy",
-    "KHR_materials_clearcoat",
-    "KHR_materials_dispersion",
-    "KHR_materials_emissive_strength",
-    "KHR_materials_ior",
-    "KHR_materials_iridescence",
-    "KHR_materials_sheen",
-    "KHR_materials_specular",
-    "KHR_materials_transmission",
-    "KHR_materials_unlit",
-    "KHR_materials_volume",
-}
 #: Extensions we can honour when a file marks them required.
 SUPPORTED_REQUIRED_EXTENSIONS = {
     "KHR_mesh_quantization",

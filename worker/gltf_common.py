@@ -1,6 +1,6 @@
 """What the glTF container reader and writer (worker/gltf.py) share with its decoders (worker/draco.py,
-worker/meshopt.py), which it imports: the accessor type tables, accessor bounds, and removing an extension once
-decoded."""
+worker/meshopt.py) and the export's pruning (worker/gltf_prune.py), which it imports: the accessor type tables,
+accessor bounds, the appearance extensions, and removing an extension once decoded."""
 
 from __future__ import annotations
 
@@ -17,6 +17,28 @@ COMPONENT_DTYPES: dict[int, np.dtype] = {
     5126: np.dtype("<f4"),
 }
 TYPE_SIZES = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+
+#: Extensions of appearance only (textures, materials, lights): the geometry we read does not depend on
+#: them and the export keeps them verbatim, ``extensionsRequired`` included, so a file that requires one
+#: is accepted and its output requires it too. KHR_texture_basisu is not among them: the service's page
+#: (three.js without a KTX2 transcoder) could not show such a result.
+APPEARANCE_EXTENSIONS = frozenset({
+    "EXT_texture_webp",
+    "EXT_texture_avif",
+    "KHR_texture_transform",
+    "KHR_lights_punctual",
+    "KHR_materials_anisotropy",
+    "KHR_materials_clearcoat",
+    "KHR_materials_dispersion",
+    "KHR_materials_emissive_strength",
+    "KHR_materials_ior",
+    "KHR_materials_iridescence",
+    "KHR_materials_sheen",
+    "KHR_materials_specular",
+    "KHR_materials_transmission",
+    "KHR_materials_unlit",
+    "KHR_materials_volume",
+})
 
 
 def accessor_bounds(rows: np.ndarray) -> tuple[list[float | int], list[float | int]]:

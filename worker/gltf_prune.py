@@ -20,30 +20,18 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
-#: Extensions known to hold no accessor or bufferView index (textures, materials, lights, quantisation,
-#: metadata). Images, which may sit in a bufferView, are core and handled.
-SAFE_EXTENSIONS = frozenset({
-    "EXT_texture_webp",
-    "EXT_texture_avif",
+from worker.gltf_common import APPEARANCE_EXTENSIONS
+
+#: Extensions known to hold no accessor or bufferView index: those of appearance the export keeps, and
+#: others of textures, materials, quantisation and metadata. Images, which may sit in a bufferView, are core
+#: and handled.
+SAFE_EXTENSIONS = APPEARANCE_EXTENSIONS | {
     "KHR_texture_basisu",
-    "KHR_texture_transform",
-    "KHR_lights_punctual",
-    "KHR_materials_anisotropy",
-    "KHR_materials_clearcoat",
-    "KHR_materials_dispersion",
-    "KHR_materials_emissive_strength",
-    "KHR_materials_ior",
-    "KHR_materials_iridescence",
     "KHR_materials_pbrSpecularGlossiness",
-    "KHR_materials_sheen",
-    "KHR_materials_specular",
-    "KHR_materials_transmission",
-    "KHR_materials_unlit",
     "KHR_materials_variants",
-    "KHR_materials_volume",
     "KHR_mesh_quantization",
     "KHR_xmp_json_ld",
-})
+}
 #: New starts of the kept byte ranges keep their old start modulo this (every component and stride
 #: alignment glTF asks for divides it).
 ALIGN = 16
