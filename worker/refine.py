@@ -670,6 +670,7 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
     # and when other points become the extremes the next refit can frame the subject otherwise: on the dev
     # flamingo a level rose to IoU 0.78 and ended at 0.38 (session 27). The level returns the best refit state.
     best: tuple[float, dict[str, torch.Tensor] | None] = (-1.0, None)
+    best_now, best_losses = False, losses
     for it in range(total):
         if it == cfg.iters_global:  # second stage: the nodes move too
             opt.param_groups[3]["lr"] = cfg.lr_rot
@@ -684,7 +685,8 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
                     et, en = torch.as_tensor(et), torch.as_tensor(en)
                 covered = pb.render(x_all)
                 iou_now = float(_iou(covered, pb.fg).mean()) if cfg.keep_best else -1.0
-                if iou_now > best[0]:
+                best_now = iou_now > best[0]
+                if best_now:
                     best = (iou_now, {k: v.detach().clone() for k, v in p.state_dict().items()})
         Rn, cn, Rg, nodes = _node_transforms(pb, p)
         xp = _global(_apply(pb.Wp_apply, pb.xp0, Rn, cn), pb, Rg, p)  # (T, P, 3)
@@ -748,6 +750,8 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
         losses = {k: float(v.detach()) for k, v in (("total", loss), ("outside", l_out), ("coverage", l_cov),
                   ("edge", l_edge), ("arap", l_arap), ("acc", l_acc), ("acc_points", l_accp), ("depth", l_depth),
                   ("anchor", l_anchor), ("boundary", l_bnd))}
+        if covered is not None and best_now:  # this iteration's terms are those of the best state
+            best_losses = losses
         if progress is not None and it % 10 == 0:
             progress(it / total)
         if cfg.max_seconds is not None and time.perf_counter() - t_start > cfg.max_seconds:
@@ -758,6 +762,7 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
     iou_end = _iou(pb.render(xn), pb.fg)
     if best[1] is not None and best[0] > iou_end.mean():
         p.load_state_dict(best[1])
+        losses = best_losses
         with torch.no_grad():
             xn = _all_vertices(pb, p).double().numpy()
         pb.refit(xn)
