@@ -498,24 +498,25 @@ def write_glb_file(path: str | Path, doc_json: dict[str, Any], builder: BinaryBu
     size = builder.size if compaction is None else compaction.size
     pad = -size % 4
     total = 12 + 8 + len(raw) + (8 + size + pad if size else 0)
-    ranges = ((0, builder.size, 0),) if compaction is None else compaction.ranges
     with open(path, "wb") as f:
         f.write(struct.pack("<4sII", GLB_MAGIC, 2, total))
         f.write(struct.pack("<II", len(raw), CHUNK_JSON) + raw)
         if size:
             f.write(struct.pack("<II", size + pad, CHUNK_BIN))
-            source: BinaryIO
-            if builder.spool is not None:
-                builder.spool.flush()
-                source = builder.spool
-            else:
-                source = io.BytesIO(b"".join(builder.parts))
             written = 0
-            for old, length, new in ranges:
-                f.write(b"\x00" * (new - written))
-                source.seek(old)
-                _copy_exactly(source, f, length)
-                written = new + length
+            if compaction is None and builder.spool is None:  # in memory, written as it is
+                for part in builder.parts:
+                    f.write(part)
+                written = size
+            else:
+                if builder.spool is not None:
+                    builder.spool.flush()
+                source = builder.spool if builder.spool is not None else io.BytesIO(b"".join(builder.parts))
+                for old, length, new in ((0, size, 0),) if compaction is None else compaction.ranges:
+                    f.write(b"\x00" * (new - written))
+                    source.seek(old)
+                    _copy_exactly(source, f, length)
+                    written = new + length
             f.write(b"\x00" * (size - written + pad))
     return total
 

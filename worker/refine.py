@@ -505,7 +505,7 @@ def _edge_faces(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _outline_points(pb: Any, x: np.ndarray, uv: np.ndarray, covered: np.ndarray, step: float) -> tuple | None:
     """Points on the outer outline of each frame of ``x`` (T, N, 3, normalised) as ``pb`` sees it, ``uv``
     (T, N, 2) its framed pixels and ``covered`` (T, S, S) its render -> (blend weights (T, C, K), or
-    :class:`_FrameWeights` from :data:`SPARSE_FROM_NODES` nodes on; positions on
+    :class:`_FrameWeights` where the problem's weights are sparse; positions on
     the start sequence (T, C, 3), outward normals (T, C, 2), lengths ds (T, C)), padded per frame with ds = 0, or
     None. A point lies at ``(1 - s) x_i + s x_j`` on a contour edge (one face towards the camera and one away,
     or a border edge), every ``step`` framed pixels, and is kept where exactly one side of the edge (0.75 px
@@ -570,13 +570,14 @@ def _outline_points(pb: Any, x: np.ndarray, uv: np.ndarray, covered: np.ndarray,
 
     oi, oj, s = pad(vi), pad(vj), pad(sv).float()[..., None]
     K = pb.W.shape[1]
-    if K >= SPARSE_FROM_NODES:  # the nonzero weights of the two vertices, row t·C + slot, column t·K + node
+    if pb.W_apply.is_sparse:  # as the problem's own weights: row t·C + slot, column t·K + node, the two vertices'
+        t_rows = torch.as_tensor(t_all)
         rows = torch.as_tensor(t_all * C + slot)
         cols, vals = [], []
         for v, share in ((vi, 1 - sv), (vj, sv)):
             nz = pb.W[torch.as_tensor(v)]  # (n, K)
             r, k = torch.nonzero(nz, as_tuple=True)
-            cols.append(torch.stack([rows[r], torch.as_tensor(t_all)[r] * K + k]))
+            cols.append(torch.stack([rows[r], t_rows[r] * K + k]))
             vals.append(nz[r, k] * torch.as_tensor(share, dtype=torch.float32)[r])
         m = torch.sparse_coo_tensor(torch.cat(cols, 1), torch.cat(vals), (T * C, T * K), check_invariants=True)
         W: Any = _FrameWeights(m.coalesce(), C)
