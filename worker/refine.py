@@ -794,6 +794,11 @@ def full_runs(chosen: str, auto: bool) -> list[tuple[str, int]]:
     the settings (dev flamingo from the model: 0.64-0.78 over three seeds of ``fast``), and ``full``'s settings
     alone, which fit masks rendered from the truth best, ended below ``fast`` on the dev videos (0.835 against
     0.859).
+
+    The best of the four is then polished once more (:data:`POLISH`, the next unused sample seed) and kept if it
+    gains. Session 28, dev videos, ``rdmesh eval --refine full --seed 1``: mean IoU 0.898 -> 0.910 from the
+    model's start and 0.895 -> 0.905 from the static mesh (every clip gained); ``bench_refine.py``'s ``full``
+    31.1 -> 41.7 s, inside issue 9's 60 s (docs/refine.md, session 28).
     """
     other = "static" if chosen == "model" else "model"
     return [(chosen, 0), (other, 0) if auto else (chosen, 1)]
@@ -894,8 +899,9 @@ def refine_for_job(
     if mode == "full" and not articulate:
         plan = [(st, starts_of[st], seed + k, [("fast", MODES["fast"]), ("polish", POLISH)])
                 for st, k in full_runs(chosen, start == "auto")]
+    final_polish = mode == "full" and not articulate
     stages = sum(len(item[3]) for item in plan)
-    runs_n = stages + 1 if articulate else stages  # articulate: the unsearched start's comes last
+    runs_n = stages + 1 if articulate or final_polish else stages  # the unsearched start's or the final polish
 
     def part_of(k: int) -> Any:
         return None if progress is None else (
@@ -916,6 +922,17 @@ def refine_for_job(
                 res, iou_after, chosen = r, iou_r, start_k
         restart_iou.append(runs[-1]["iou"])
     assert res is not None and iou_after is not None
+    if final_polish:  # ``full`` on a video: one more polish of the best result, with new samples
+        t_run = time.perf_counter()
+        seed_k = seed + len(plan)
+        r = refine_sequence(rest, faces, res.frames, masks, POLISH, seed=seed_k, progress=part_of(len(runs)),
+                            anchor=anchor)
+        iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
+        runs.append({"settings": "polish", "start": chosen, "seed": seed_k, "iou": round(float(iou_r.mean()), 4),
+                     "seconds": round(time.perf_counter() - t_run, 3)})
+        iterations += r.iterations
+        if iou_r.mean() > iou_after.mean():
+            res, iou_after = r, iou_r
     if art_report is not None:  # the plain refinement of the unsearched start, as without the search
         r = refine_sequence(rest, faces, unsearched, masks, mode, seed=seed, progress=part_of(stages))
         iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)

@@ -204,8 +204,9 @@ def test_job_step_restarts_keep_the_best_fit(scene) -> None:
 
 def test_full_on_a_video_keeps_the_best_of_fast_and_its_polish_from_two_starts(scene) -> None:
     """``full`` on a video: ``fast`` and then :data:`worker.refine.POLISH` from that result, from the job's start
-    and from the other one (``auto``), or twice from the chosen start with seeds seed and seed + 1; the step keeps
-    the highest mean IoU of the four, and the first of them is exactly what a ``fast`` job gives."""
+    and from the other one (``auto``), or twice from the chosen start with seeds seed and seed + 1; then the best
+    of the four polished once more with seed + 2. The step keeps the highest mean IoU of the five, and the first
+    of them is exactly what a ``fast`` job gives."""
     cond, faces = scene["cond"], scene["faces"]
     seq, masks = scene["seq"][::2], scene["masks"][::2]  # 8 frames: four refinements stay quick
     shaky = seq + np.random.default_rng(2).normal(0.0, 0.04, seq.shape)
@@ -218,8 +219,10 @@ def test_full_on_a_video_keeps_the_best_of_fast_and_its_polish_from_two_starts(s
     full = refine_for_job(cond, faces, shaky, masks, iou_fn, "full", "auto", seed=3, progress=seen.append).report
     chosen = fast["start"]
     other = "static" if chosen == "model" else "model"
+    first_four = max(full["runs"][:4], key=lambda r: r["iou"])
     assert [(r["settings"], r["start"], r["seed"]) for r in full["runs"]] == [
-        ("fast", chosen, 3), ("polish", chosen, 3), ("fast", other, 3), ("polish", other, 3)]
+        ("fast", chosen, 3), ("polish", chosen, 3), ("fast", other, 3), ("polish", other, 3),
+        ("polish", first_four["start"], 5)]
     assert full["runs"][0]["iou"] == pytest.approx(fast["silhouette_iou_after"]["mean"], abs=1e-4)
     best = max(full["runs"], key=lambda r: r["iou"])
     assert full["silhouette_iou_after"]["mean"] == pytest.approx(best["iou"], abs=1e-4)
@@ -227,7 +230,8 @@ def test_full_on_a_video_keeps_the_best_of_fast_and_its_polish_from_two_starts(s
     assert seen == sorted(seen) and seen[-1] <= 1.0
     pinned = refine_for_job(cond, faces, shaky, masks, iou_fn, "full", "static", seed=3).report
     assert [(r["settings"], r["start"], r["seed"]) for r in pinned["runs"]] == [
-        ("fast", "static", 3), ("polish", "static", 3), ("fast", "static", 4), ("polish", "static", 4)]
+        ("fast", "static", 3), ("polish", "static", 3), ("fast", "static", 4), ("polish", "static", 4),
+        ("polish", "static", 5)]
 
 
 def test_job_step_keeps_the_rest_shape_not_the_condition_pose(scene) -> None:
