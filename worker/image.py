@@ -26,7 +26,7 @@ import numpy as np
 
 from worker.errors import InvalidVideo, NoForeground
 from worker.video import Segmentation, VideoFrames, VideoLimits, segment
-from worker.video.container import check_dims
+from worker.video.container import check_dims, ftyp_brands
 from worker.video.segment import uniform_background
 
 ImageFormat = Literal["png", "jpeg", "webp", "avif"]
@@ -46,11 +46,8 @@ def sniff_image(head: bytes) -> ImageFormat | None:
         return "jpeg"
     if len(head) >= 12 and head[:4] == b"RIFF" and head[8:12] == b"WEBP":
         return "webp"
-    if len(head) >= 16 and head[4:8] == b"ftyp":
-        size = int.from_bytes(head[:4], "big")
-        brands = [head[8:12]] + [head[i : i + 4] for i in range(16, min(size, len(head)) - 3, 4)]
-        if any(b in _AVIF_BRANDS for b in brands):
-            return "avif"
+    if len(head) >= 16 and any(b in _AVIF_BRANDS for b in ftyp_brands(head)):
+        return "avif"
     return None
 
 

@@ -21,6 +21,7 @@ from worker.video import (
     segment,
     sniff_container,
 )
+from worker.video.container import ftyp_brands
 
 ROOT = Path(__file__).resolve().parents[2]
 DATA = ROOT / "tests" / "data"
@@ -122,6 +123,15 @@ def test_mangled_files_raise_only_typed_errors(name: str, tmp_path: Path) -> Non
 
 def i_seed(name: str) -> int:
     return sum(map(ord, name))
+
+
+def test_ftyp_brands_reads_the_major_and_compatible_brands_inside_the_box() -> None:
+    """The ISO-BMFF brand list both sniffers read (the image's AVIF test, the container's still-image test)."""
+    head = b"\0\0\0\x1cftypmif1\0\0\0\0mif1avifmiaf" + b"\0\0\0\x08free"
+    assert ftyp_brands(head) == [b"mif1", b"mif1", b"avif", b"miaf"]  # stops at the box's end (28 bytes)
+    assert ftyp_brands(head[:22]) == [b"mif1", b"mif1"]  # only whole brands inside the bytes given
+    assert ftyp_brands(b"\0\0\0\x10ftypisom\0\0\0\0") == [b"isom"]
+    assert ftyp_brands(b"\0\0\0\x08moov") == [] and ftyp_brands(b"ftyp") == []
 
 
 def test_sniff_container() -> None:

@@ -21,6 +21,15 @@ _MOOV_PARSE_CAP = 32 << 20  # bytes of moov read into memory for the size check
 _EBML_SCAN_BYTES = 1 << 20  # Matroska track headers sit in the first MiB in practice
 
 
+def ftyp_brands(head: bytes) -> list[bytes]:
+    """The brands of an ISO-BMFF file's leading ``ftyp`` box in ``head`` (its first bytes): the major brand, then
+    the compatible brands that lie inside both the box and ``head``; [] when ``head`` does not start with one."""
+    if len(head) < 12 or head[4:8] != b"ftyp":
+        return []
+    size = struct.unpack(">I", head[:4])[0]
+    return [head[8:12]] + [head[i : i + 4] for i in range(16, min(size, len(head)) - 3, 4)]
+
+
 def sniff_container(head: bytes) -> str | None:
     """Return the container family of a file from its first bytes: "mov", "matroska", "gif" or None."""
     if head[:6] in (b"GIF87a", b"GIF89a"):
@@ -71,7 +80,7 @@ def _scan_bmff(f: BinaryIO, file_size: int) -> _HeaderScan:
         if off + size > file_size:
             scan.truncated = True
             break
-        if first and typ == b"ftyp" and hdr[8:12] in _STILL_BRANDS:
+        if first and set(ftyp_brands(hdr)[:1]) & _STILL_BRANDS:  # the major brand
             scan.still_image = True
         first = False
         if typ == b"moov" and moov is None and size <= _MOOV_PARSE_CAP:
