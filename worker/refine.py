@@ -37,8 +37,8 @@ from scipy.spatial import cKDTree
 from model.camera import fit_camera
 from model.silhouette import FOREGROUND_THRESHOLD, FRAME_MARGIN, rasterise_sequence
 
-__all__ = ["AFTER_SEARCH_SOFTER", "MODES", "RefineResult", "RefineSettings", "after_search", "edge_distortion",
-           "mesh_edges", "refine_sequence"]
+__all__ = ["AFTER_SEARCH_SOFTER", "MODES", "RefineResult", "RefineSettings", "acceleration", "after_search",
+           "edge_distortion", "jitter", "mesh_edges", "refine_sequence"]
 
 
 @dataclass(frozen=True)
@@ -167,6 +167,19 @@ def edge_distortion(seq: np.ndarray, cond: np.ndarray, faces: np.ndarray) -> flo
     e, l0 = e[ok], l0[ok]
     lt = np.linalg.norm(seq[:, e[:, 0]] - seq[:, e[:, 1]], axis=-1)  # (T, E)
     return float(np.mean(np.abs(lt - l0) / l0))
+
+
+def acceleration(seq: np.ndarray) -> float:
+    """Mean per-vertex |x(t+1) − 2 x(t) + x(t−1)| of ``seq`` (T, N, 3); 0 for fewer than 3 frames."""
+    x = np.asarray(seq, np.float64)
+    return float(np.linalg.norm(x[2:] - 2 * x[1:-1] + x[:-2], axis=-1).mean()) if len(x) > 2 else 0.0
+
+
+def jitter(seq: np.ndarray, truth: np.ndarray) -> float:
+    """:func:`acceleration` of ``seq`` over that of ``truth`` (same shape and units): 1 when the result moves as
+    smoothly as the clip; nan when the truth does not accelerate (a still clip, or fewer than 3 frames)."""
+    ref = acceleration(truth)
+    return acceleration(seq) / ref if ref > 0 else float("nan")
 
 
 def control_nodes(cond: np.ndarray, k: int) -> np.ndarray:
@@ -782,6 +795,14 @@ def settings(mode: str, **overrides: Any) -> RefineSettings:
 #: ``full``'s second refinement on a video: ``full``'s last level (128 nodes, 2,000 samples, 120 iterations) with the
 #: framing gradient of ``fast``, started from a ``fast`` result (no coarse passes, no rigid stage).
 POLISH = replace(MODES["full"], coarse=(), iters_global=0, frame_grad=True)
+#: ``full``'s last step on a video (session 28, :func:`full_runs`): its best result, smoothed over time by a Gaussian
+#: of this many frames, then polished by :data:`POLISH` with a temporal term on the surface points (``fast``'s is 3).
+#: Against the plain polish, dev videos at seeds 0-2 from both starts: EucD lower in all six, mean 0.260 against
+#: 0.263; acceleration over the truth's (seed 0) 3.62 against 4.26 from the model; IoU 0.906 / 0.903 / 0.910
+#: against 0.911 / 0.910 / 0.911 from the model, 0.904 / 0.904 / 0.905 against 0.902 / 0.905 / 0.907 from the
+#: static mesh (docs/refine.md).
+FINAL_SMOOTH_FRAMES = 1.0
+FINAL_POLISH = replace(POLISH, w_acc_points=10.0)
 
 
 def full_runs(chosen: str, auto: bool) -> list[tuple[str, int]]:
@@ -795,10 +816,11 @@ def full_runs(chosen: str, auto: bool) -> list[tuple[str, int]]:
     alone, which fit masks rendered from the truth best, ended below ``fast`` on the dev videos (0.835 against
     0.859).
 
-    The best of the four is then polished once more (:data:`POLISH`, the next unused sample seed) and kept if it
-    gains. Session 28, dev videos, ``rdmesh eval --refine full --seed 1``: mean IoU 0.898 -> 0.910 from the
-    model's start and 0.895 -> 0.905 from the static mesh (every clip gained); ``bench_refine.py``'s ``full``
-    31.1 -> 41.7 s, inside issue 9's 60 s (docs/refine.md, session 28).
+    The best of the four is then smoothed over time and polished once more (:data:`FINAL_POLISH`, the next unused
+    sample seed), and kept if its mean IoU is higher. Session 28, dev videos, ``rdmesh eval --refine full``: mean
+    IoU at seeds 0 / 1 / 2 0.904 / 0.898 / 0.904 -> 0.906 / 0.903 / 0.910 from the model's start and 0.901 /
+    0.895 / 0.896 -> 0.904 / 0.904 / 0.905 from the static mesh; ``bench_refine.py``'s ``full`` 31.1 -> about
+    42 s, inside issue 9's 60 s (docs/refine.md, session 28).
     """
     other = "static" if chosen == "model" else "model"
     return [(chosen, 0), (other, 0) if auto else (chosen, 1)]
@@ -922,13 +944,16 @@ def refine_for_job(
                 res, iou_after, chosen = r, iou_r, start_k
         restart_iou.append(runs[-1]["iou"])
     assert res is not None and iou_after is not None
-    if final_polish:  # ``full`` on a video: one more polish of the best result, with new samples
+    if final_polish:  # ``full`` on a video: the best result smoothed and polished once more, with new samples
         t_run = time.perf_counter()
         seed_k = seed + len(plan)
-        r = refine_sequence(rest, faces, res.frames, masks, POLISH, seed=seed_k, progress=part_of(len(runs)),
+        x = res.frames
+        if len(x) > 1:
+            x = ndimage.gaussian_filter1d(x, FINAL_SMOOTH_FRAMES, axis=0, mode="nearest")
+        r = refine_sequence(rest, faces, x, masks, FINAL_POLISH, seed=seed_k, progress=part_of(len(runs)),
                             anchor=anchor)
         iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
-        runs.append({"settings": "polish", "start": chosen, "seed": seed_k, "iou": round(float(iou_r.mean()), 4),
+        runs.append({"settings": "final", "start": chosen, "seed": seed_k, "iou": round(float(iou_r.mean()), 4),
                      "seconds": round(time.perf_counter() - t_run, 3)})
         iterations += r.iterations
         if iou_r.mean() > iou_after.mean():

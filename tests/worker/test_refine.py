@@ -22,7 +22,9 @@ from worker.pipeline import STAGES, animate
 from worker.refine import (
     _blend_weights,
     _rodrigues,
+    acceleration,
     edge_distortion,
+    jitter,
     mesh_edges,
     refine_for_job,
     refine_sequence,
@@ -80,6 +82,20 @@ def test_refinement_from_the_static_mesh_follows_the_silhouettes(scene) -> None:
     assert edge_distortion(res.frames, cond, faces) < 0.03
     # Its internal IoU (own camera and framing) agrees with the job's metric.
     assert abs(res.iou_end.mean() - after) < 0.05
+
+
+def test_jitter_is_the_acceleration_over_the_truths() -> None:
+    """``jitter`` (the eval's and refine_sweep's smoothness figure): 1 for the truth itself, 0 for a motion at
+    constant velocity, above 1 once frame-to-frame noise is added; nan against a still clip."""
+    t = np.linspace(0.0, 1.0, 32)[:, None, None]
+    base = np.random.default_rng(0).normal(size=(1, 50, 3))
+    truth = base + np.concatenate([np.sin(4 * t), t ** 2, 0 * t], axis=-1)  # (32, 50, 3)
+    assert acceleration(truth[:2]) == 0.0 and acceleration(truth) > 0
+    assert jitter(truth, truth) == pytest.approx(1.0)
+    assert jitter(base + t * np.array([1.0, 0.0, 0.0]), truth) == pytest.approx(0.0, abs=1e-9)
+    noisy = truth + np.random.default_rng(1).normal(0.0, 0.01, truth.shape)
+    assert jitter(noisy, truth) > 2.0
+    assert np.isnan(jitter(truth, np.repeat(base, 32, axis=0)))
 
 
 def test_refinement_is_deterministic(scene) -> None:
@@ -205,8 +221,8 @@ def test_job_step_restarts_keep_the_best_fit(scene) -> None:
 def test_full_on_a_video_keeps_the_best_of_fast_and_its_polish_from_two_starts(scene) -> None:
     """``full`` on a video: ``fast`` and then :data:`worker.refine.POLISH` from that result, from the job's start
     and from the other one (``auto``), or twice from the chosen start with seeds seed and seed + 1; then the best
-    of the four polished once more with seed + 2. The step keeps the highest mean IoU of the five, and the first
-    of them is exactly what a ``fast`` job gives."""
+    of the four smoothed and polished once more with seed + 2 (``final``). The step keeps the highest mean IoU of
+    the five, and the first of them is exactly what a ``fast`` job gives."""
     cond, faces = scene["cond"], scene["faces"]
     seq, masks = scene["seq"][::2], scene["masks"][::2]  # 8 frames: four refinements stay quick
     shaky = seq + np.random.default_rng(2).normal(0.0, 0.04, seq.shape)
@@ -222,7 +238,7 @@ def test_full_on_a_video_keeps_the_best_of_fast_and_its_polish_from_two_starts(s
     first_four = max(full["runs"][:4], key=lambda r: r["iou"])
     assert [(r["settings"], r["start"], r["seed"]) for r in full["runs"]] == [
         ("fast", chosen, 3), ("polish", chosen, 3), ("fast", other, 3), ("polish", other, 3),
-        ("polish", first_four["start"], 5)]
+        ("final", first_four["start"], 5)]
     assert full["runs"][0]["iou"] == pytest.approx(fast["silhouette_iou_after"]["mean"], abs=1e-4)
     best = max(full["runs"], key=lambda r: r["iou"])
     assert full["silhouette_iou_after"]["mean"] == pytest.approx(best["iou"], abs=1e-4)
@@ -231,7 +247,7 @@ def test_full_on_a_video_keeps_the_best_of_fast_and_its_polish_from_two_starts(s
     pinned = refine_for_job(cond, faces, shaky, masks, iou_fn, "full", "static", seed=3).report
     assert [(r["settings"], r["start"], r["seed"]) for r in pinned["runs"]] == [
         ("fast", "static", 3), ("polish", "static", 3), ("fast", "static", 4), ("polish", "static", 4),
-        ("polish", "static", 5)]
+        ("final", "static", 5)]
 
 
 def test_job_step_keeps_the_rest_shape_not_the_condition_pose(scene) -> None:
