@@ -42,7 +42,7 @@ from model.camera import fit_camera  # noqa: E402
 from model.silhouette import OVERSAMPLE, frame, render_framed_silhouettes, render_silhouettes, silhouette_iou  # noqa: E402
 from model.train.metrics import eucd_per_frame  # noqa: E402
 from model.weld import weld  # noqa: E402
-from worker.refine import edge_distortion, refine_for_job, refine_sequence, settings  # noqa: E402
+from worker.refine import edge_distortion, jitter, refine_for_job, refine_sequence, settings  # noqa: E402
 
 S = 128
 
@@ -67,12 +67,6 @@ def eucd(pred: np.ndarray, gt: np.ndarray, rest: np.ndarray) -> tuple[float, flo
     """The paper's EucD over all frames and of frame 1 (:func:`model.train.metrics.eucd_per_frame`)."""
     per = eucd_per_frame(*(torch.as_tensor(np.asarray(x, np.float64))[None] for x in (pred, gt, rest)))[0]
     return float(per.mean()), float(per[0])
-
-
-def acceleration(seq: np.ndarray) -> float:
-    """Mean per-vertex |x_(t+1) - 2 x_t + x_(t-1)| of ``seq`` (T, N, 3) (0 for fewer than 3 frames)."""
-    x = np.asarray(seq, np.float64)
-    return float(np.linalg.norm(x[2:] - 2 * x[1:-1] + x[:-2], axis=-1).mean()) if len(x) > 2 else 0.0
 
 
 def main() -> None:
@@ -139,9 +133,7 @@ def main() -> None:
             secs = time.perf_counter() - t0
             iou = float(silhouette_iou(render_framed_silhouettes(frames, wf, S).masks, masks).mean())
             e, e1 = eucd(frames[:, inv], seq, rest)
-            acc_gt = acceleration(seq)
-            jitter = acceleration(frames[:, inv]) / acc_gt if acc_gt > 0 else float("nan")
-            per_seed.append((e_static, e, e1, iou, edge_distortion(frames, wv, wf), secs, jitter))
+            per_seed.append((e_static, e, e1, iou, edge_distortion(frames, wv, wf), secs, jitter(frames[:, inv], seq)))
         ps = np.array(per_seed)
         rows.append(ps.mean(axis=0))
         best.append(ps[:, 3].max())

@@ -263,3 +263,24 @@ def test_eval_image_reports_each_clip(tmp_path) -> None:
     (row,) = json.loads((out / "image.json").read_text())["clips"]
     assert row["clip"] == "robot_dance" and 0.0 <= row["model_iou"] <= 1.0 and row["model_eucd"] >= 0.0
     assert (out / "robot_dance" / "image.png").is_file() and (out / "image.md").is_file()
+
+
+def test_eval_reports_each_clip_against_its_ground_truth(tmp_path) -> None:
+    """``rdmesh eval`` on a folder of clips (the bundled example, refinement off): the table and the JSON hold
+    every figure of issue 6's table, the result's jitter among them, and the per-clip strip."""
+    import shutil
+
+    clips = tmp_path / "clips"
+    shutil.copytree(EXAMPLE, clips / "robot_dance")
+    out = tmp_path / "eval"
+    result = CliRunner().invoke(app, ["eval", str(clips), "--refine", "off", "--steps", "2", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    doc = json.loads((out / "eval.json").read_text())
+    (row,) = doc["clips"]
+    assert row["clip"] == "robot_dance" and 0.0 <= row["iou"] <= 1.0
+    for key in ("eucd", "eucd_frame1", "static_eucd", "no_rect_eucd", "edge", "jitter"):
+        assert np.isfinite(row[key]) and row[key] >= 0.0, key
+    assert row["static_eucd"] == pytest.approx(0.1747, abs=1e-3)  # the dev robot's (meta.json EucD_static)
+    assert row["jitter"] > 0.0 and doc["ratio_to_static"] == pytest.approx(row["eucd"] / row["static_eucd"])
+    assert "| jitter |" in (out / "eval.md").read_text().splitlines()[0]
+    assert (out / "robot_dance.png").is_file()
