@@ -930,32 +930,33 @@ def refine_for_job(
             lambda f: progress(share + (1.0 - share - tail) * (k + f) / runs_n))
 
     res, iou_after, restart_iou, runs = None, None, [], []
+
+    def run_stage(name_j: str, start_k: str, x: np.ndarray, settings_j: RefineSettings,
+                  seed_k: int) -> tuple[RefineResult, np.ndarray]:
+        """One refinement of the plan, scored by the job's IoU and listed in ``runs``."""
+        nonlocal iterations
+        t_run = time.perf_counter()
+        r = refine_sequence(rest, faces, x, masks, settings_j, seed=seed_k, progress=part_of(len(runs)),
+                            anchor=anchor)
+        iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
+        runs.append({"settings": name_j, "start": start_k, "seed": seed_k, "iou": round(float(iou_r.mean()), 4),
+                     "seconds": round(time.perf_counter() - t_run, 3)})
+        iterations += r.iterations
+        return r, iou_r
+
     for start_k, x, seed_k, chain in plan:
         for name_j, settings_j in chain:
-            t_run = time.perf_counter()
-            r = refine_sequence(rest, faces, x, masks, settings_j, seed=seed_k, progress=part_of(len(runs)),
-                                anchor=anchor)
+            r, iou_r = run_stage(name_j, start_k, x, settings_j, seed_k)
             x = r.frames
-            iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
-            runs.append({"settings": name_j, "start": start_k, "seed": seed_k, "iou": round(float(iou_r.mean()), 4),
-                         "seconds": round(time.perf_counter() - t_run, 3)})
-            iterations += r.iterations
             if iou_after is None or iou_r.mean() > iou_after.mean():
                 res, iou_after, chosen = r, iou_r, start_k
         restart_iou.append(runs[-1]["iou"])
     assert res is not None and iou_after is not None
     if final_polish:  # ``full`` on a video: the best result smoothed and polished once more, with new samples
-        t_run = time.perf_counter()
-        seed_k = seed + len(plan)
         x = res.frames
         if len(x) > 1:
             x = ndimage.gaussian_filter1d(x, FINAL_SMOOTH_FRAMES, axis=0, mode="nearest")
-        r = refine_sequence(rest, faces, x, masks, FINAL_POLISH, seed=seed_k, progress=part_of(len(runs)),
-                            anchor=anchor)
-        iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
-        runs.append({"settings": "final", "start": chosen, "seed": seed_k, "iou": round(float(iou_r.mean()), 4),
-                     "seconds": round(time.perf_counter() - t_run, 3)})
-        iterations += r.iterations
+        r, iou_r = run_stage("final", chosen, x, FINAL_POLISH, seed + len(plan))
         if iou_r.mean() > iou_after.mean():
             res, iou_after = r, iou_r
     if art_report is not None:  # the plain refinement of the unsearched start, as without the search
