@@ -72,6 +72,15 @@ class RefineSettings:
     # 1.84 / 1.10 / 0.95 × the clips' own; `full` on 6 of them: IoU 0.940 with 0, 0.931 with 10 (docs/refine.md).
     w_acc_points: float = 0.0
     w_depth: float = 0.5
+    # The depth term holds node depths to the job's start (``True``) rather than to the start of each pass.
+    # Held to each pass's start, depth drifted from pass to pass: from the bind pose, the dev soldier's arms
+    # ended 0.30 of its size behind the body (the truth: 0.01), as the outside term shrinks a part by moving it
+    # away from the camera. `fast` from the static mesh, GT-rendered masks (bench/refine_sweep.py), EucD / IoU
+    # on data/engine16 and data/engine48 (48 clips of 15 real assets, `--count 48 --seed 11 --real-share 1.0`):
+    # per pass 0.148 / 0.904 and 0.213 / 0.930; to the start 0.148 / 0.909 and 0.211 / 0.930; with ``w_depth``
+    # 2, 0.157 / 0.901 and 0.208 / 0.931 (the same pooled EucD and IoU, acceleration 3.77 against 4.67 × the
+    # clips'); 8, 0.158 / 0.904 and 0.208 / 0.929 (session 29, docs/refine.md).
+    depth_to_start: bool = False
     # Frames pinned to given positions (``refine_sequence(anchor=...)``: a chained window's shared frames, which
     # the previous window has already animated), per frame times that frame's anchor weight in [0, 1].
     w_anchor: float = 100.0
@@ -123,7 +132,7 @@ def after_search(cfg: RefineSettings) -> RefineSettings:
 
 MODES: dict[str, RefineSettings] = {
     "fast": RefineSettings(nodes=64, samples=1000, iters_global=30, iters=90, coarse=((16, 60),), cover_every=6,
-                           w_acc_points=3.0, w_boundary=10.0, frame_grad=True),
+                           w_acc_points=3.0, w_boundary=10.0, frame_grad=True, w_depth=2.0, depth_to_start=True),
     "full": RefineSettings(nodes=128, samples=2000, edge_subset=1000, iters_global=50, iters=120,
                            coarse=((16, 100), (48, 100)), w_boundary=10.0),
 }
@@ -279,7 +288,8 @@ class _Problem:
     """
 
     def __init__(self, cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: _Masks,
-                 cfg: RefineSettings, seed: int, anchor: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 cfg: RefineSettings, seed: int, anchor: tuple[np.ndarray, np.ndarray] | None = None,
+                 depth_ref: np.ndarray | None = None) -> None:
         self.centre = cond.mean(axis=0)
         self.scale = float(np.abs(cond - self.centre).max()) or 1.0
         c = (cond - self.centre) / self.scale
@@ -326,6 +336,11 @@ class _Problem:
                            torch.as_tensor(np.asarray(anchor[1], dtype=np.float64), dtype=torch.float32))
         self.x0 = torch.as_tensor(x0, dtype=torch.float32)
         self.g0 = self.x0[:, torch.as_tensor(self.node_idx)]  # (T, K, 3) node positions of the start
+        # (T, K) node depths the depth term holds to: the start's, or those of ``depth_ref`` (an earlier start)
+        zr = self.g0[..., 2] if depth_ref is None else torch.as_tensor(
+            ((np.asarray(depth_ref, dtype=np.float64)[:, self.node_idx, 2] - self.centre[2]) / self.scale),
+            dtype=torch.float32)
+        self.z_ref = zr
         self.c0 = self.x0.mean(dim=1)  # (T, 3) centroid of each start frame
         self.refit(x0)
 
@@ -611,6 +626,7 @@ def refine_sequence(
     seed: int = 0,
     progress: Any = None,
     anchor: tuple[np.ndarray, np.ndarray] | None = None,
+    depth_ref: np.ndarray | None = None,
 ) -> RefineResult:
     """Refine ``init`` (T, N, 3), an animation of ``cond`` (N, 3) with ``faces`` (F, 3), so its silhouettes
     seen by the camera of DESIGN.md §3 match ``masks`` (T, S, S), the video's framed silhouettes.
@@ -646,7 +662,8 @@ def refine_sequence(
                 progress((done + f * n) / sum(work))
 
         res = _refine_level(cond, faces, init if res is None else res.frames, targets,
-                            replace(lv, max_seconds=budget), seed, part, start_iou=first is None, anchor=anchor)
+                            replace(lv, max_seconds=budget), seed, part, start_iou=first is None, anchor=anchor,
+                            depth_ref=depth_ref if depth_ref is not None else (init if cfg.depth_to_start else None))
         first = res.iou_start if first is None else first
         done += n
         iters += res.iterations
@@ -657,11 +674,12 @@ def refine_sequence(
 
 def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: _Masks, cfg: RefineSettings,
                   seed: int, progress: Any, start_iou: bool = True,
-                  anchor: tuple[np.ndarray, np.ndarray] | None = None) -> RefineResult:
+                  anchor: tuple[np.ndarray, np.ndarray] | None = None,
+                  depth_ref: np.ndarray | None = None) -> RefineResult:
     """One embedded-deformation pass of :func:`refine_sequence` with ``cfg.nodes`` control nodes
     (``start_iou=False``: the start's IoU is not rendered, ``iou_start`` is empty)."""
     t_start = time.perf_counter()
-    pb = _Problem(cond, faces, init, masks, cfg, seed, anchor)
+    pb = _Problem(cond, faces, init, masks, cfg, seed, anchor, depth_ref)
     p = _Params(pb.T, len(pb.node_idx))
     iou_start = _iou(pb.render(pb.x0.numpy()), pb.fg) if start_iou else np.zeros(0)
     nbr = torch.as_tensor(pb.nbr)
@@ -749,7 +767,7 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
             l_accp = (accp ** 2).sum(-1).mean() / ns2
         else:
             l_accp = q.new_zeros(())
-        l_depth = ((nodes[..., 2] - pb.g0[..., 2]) ** 2).mean() / ns2
+        l_depth = ((nodes[..., 2] - pb.z_ref) ** 2).mean() / ns2
         if pb.anchor is None:
             l_anchor = q.new_zeros(())
         else:
@@ -936,8 +954,9 @@ def refine_for_job(
         """One refinement of the plan, scored by the job's IoU and listed in ``runs``."""
         nonlocal iterations
         t_run = time.perf_counter()
+        # depth held to the plan's start, not to the stage before (``RefineSettings.depth_to_start``)
         r = refine_sequence(rest, faces, x, masks, settings_j, seed=seed_k, progress=part_of(len(runs)),
-                            anchor=anchor)
+                            anchor=anchor, depth_ref=starts_of[start_k] if settings_j.depth_to_start else None)
         iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
         runs.append({"settings": name_j, "start": start_k, "seed": seed_k, "iou": round(float(iou_r.mean()), 4),
                      "seconds": round(time.perf_counter() - t_run, 3)})

@@ -173,6 +173,41 @@ def test_anchored_frames_stay_where_they_are_pinned(scene) -> None:
         refine_sequence(cond, faces, static[:3], masks[:3], QUICK, anchor=(pinned, w))
 
 
+def test_the_depth_term_holds_to_the_jobs_start_across_passes(scene, monkeypatch) -> None:
+    """With ``depth_to_start`` every pass holds node depths to the sequence the refinement started from (or to
+    ``depth_ref``), not to the previous pass's result, so depth cannot drift from pass to pass; the job's step
+    hands each stage its plan's start."""
+    cond, faces, masks = scene["cond"], scene["faces"], scene["masks"]
+    static = np.repeat(cond[None], T, axis=0)
+    only_depth = settings("fast", nodes=16, samples=300, edge_subset=300, iters_global=0, iters=60,
+                          coarse=((6, 60),), w_out=0.0, w_cov=0.0, w_boundary=0.0, w_acc_points=0.0,
+                          w_depth=50.0, frame_grad=False, depth_to_start=True, keep_best=False, max_seconds=None)
+    assert settings("fast").depth_to_start
+    behind = static + [0.0, 0.0, -0.2]
+    pulled = refine_sequence(cond, faces, static, masks, only_depth, seed=0, depth_ref=behind).frames
+    assert np.abs(pulled[..., 2] - behind[..., 2]).mean() < 0.05, np.abs(pulled[..., 2] - behind[..., 2]).mean()
+    kept = refine_sequence(cond, faces, static, masks, only_depth, seed=0).frames  # held to its own start
+    assert np.abs(kept[..., 2] - static[..., 2]).max() < 1e-3
+    seen: list = []
+    original = refine_sequence
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("depth_ref"))
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr("worker.refine.refine_sequence", spy)
+    model_seq = scene["seq"] + [0.0, 0.0, 0.1]
+
+    def iou_fn(x: np.ndarray) -> np.ndarray:
+        return _iou(x, faces, masks)
+
+    quick = replace(QUICK, iters_global=2, iters=3, depth_to_start=True)
+    refine_for_job(cond, faces, model_seq, masks, iou_fn, quick, "model", seed=0)
+    refine_for_job(cond, faces, model_seq, masks, iou_fn, quick, "static", seed=0)
+    np.testing.assert_array_equal(seen[0], model_seq)
+    np.testing.assert_array_equal(seen[1], static)
+
+
 def test_job_step_keeps_the_better_start_and_falls_back(scene) -> None:
     cond, faces, seq, masks = scene["cond"], scene["faces"], scene["seq"], scene["masks"]
     static = np.repeat(cond[None], T, axis=0)
