@@ -79,7 +79,9 @@ class RefineSettings:
     # on data/engine16 and data/engine48 (48 clips of 15 real assets, `--count 48 --seed 11 --real-share 1.0`):
     # per pass 0.148 / 0.904 and 0.213 / 0.930; to the start 0.148 / 0.909 and 0.211 / 0.930; with ``w_depth``
     # 2, 0.157 / 0.901 and 0.208 / 0.931 (the same pooled EucD and IoU, acceleration 3.77 against 4.67 × the
-    # clips'); 8, 0.158 / 0.904 and 0.208 / 0.929 (session 29, docs/refine.md).
+    # clips'); 8, 0.158 / 0.904 and 0.208 / 0.929 (session 29, docs/refine.md). On in `fast` only: in `full`'s
+    # own settings the tuning clips lost EucD (engine16, `--mode full`: 0.155 -> 0.161), and on the dev videos
+    # the IoU fell below 0.9; `full` has it through its `fast` stages.
     depth_to_start: bool = False
     # Frames pinned to given positions (``refine_sequence(anchor=...)``: a chained window's shared frames, which
     # the previous window has already animated), per frame times that frame's anchor weight in [0, 1].
