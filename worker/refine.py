@@ -339,10 +339,9 @@ class _Problem:
         self.x0 = torch.as_tensor(x0, dtype=torch.float32)
         self.g0 = self.x0[:, torch.as_tensor(self.node_idx)]  # (T, K, 3) node positions of the start
         # (T, K) node depths the depth term holds to: the start's, or those of ``depth_ref`` (an earlier start)
-        zr = self.g0[..., 2] if depth_ref is None else torch.as_tensor(
-            ((np.asarray(depth_ref, dtype=np.float64)[:, self.node_idx, 2] - self.centre[2]) / self.scale),
+        self.z_ref = self.g0[..., 2] if depth_ref is None else torch.as_tensor(
+            (np.asarray(depth_ref, dtype=np.float64)[:, self.node_idx, 2] - self.centre[2]) / self.scale,
             dtype=torch.float32)
-        self.z_ref = zr
         self.c0 = self.x0.mean(dim=1)  # (T, 3) centroid of each start frame
         self.refit(x0)
 
@@ -639,6 +638,8 @@ def refine_sequence(
     ``progress(fraction)`` is called now and then, rising across the passes.
     ``anchor``: ``(frames (A, N, 3), weights (A,))``: the first A frames are pulled towards ``frames`` with
     ``w_anchor`` times each frame's weight (every point of the surface, as the silhouette terms see it).
+    ``depth_ref`` (T, N, 3): the sequence whose node depths the depth term holds every pass to (default: ``init``
+    with ``depth_to_start``, else each pass's own start).
     """
     cfg = MODES[mode] if isinstance(mode, str) else mode
     t_start = time.perf_counter()
@@ -650,6 +651,8 @@ def refine_sequence(
     if anchor is not None and (anchor[0].shape[1:] != cond.shape or anchor[0].shape[0] > init.shape[0]
                                or np.shape(anchor[1]) != anchor[0].shape[:1]):
         raise ValueError(f"anchor: frames {anchor[0].shape}, weights {np.shape(anchor[1])}, init {init.shape}")
+    if depth_ref is not None and np.shape(depth_ref) != init.shape:
+        raise ValueError(f"depth_ref {np.shape(depth_ref)} is not the shape of init {init.shape}")
     levels = [replace(cfg, nodes=k, iters=n, coarse=(), iters_global=cfg.iters_global if i == 0 else 0)
               for i, (k, n) in enumerate(cfg.coarse)]
     levels.append(replace(cfg, coarse=(), iters_global=0 if levels else cfg.iters_global))
