@@ -658,6 +658,8 @@ def refine_sequence(
     levels.append(replace(cfg, coarse=(), iters_global=0 if levels else cfg.iters_global))
     work = [lv.iters_global + lv.iters for lv in levels]
     targets = _Masks.of(masks)
+    if depth_ref is None and cfg.depth_to_start:  # every pass's depth held to this start, not to its own
+        depth_ref = init
     done, iters, first, res = 0, 0, None, None
     for lv, n in zip(levels, work, strict=True):
         budget = None if cfg.max_seconds is None else max(cfg.max_seconds - (time.perf_counter() - t_start), 0.0)
@@ -668,7 +670,7 @@ def refine_sequence(
 
         res = _refine_level(cond, faces, init if res is None else res.frames, targets,
                             replace(lv, max_seconds=budget), seed, part, start_iou=first is None, anchor=anchor,
-                            depth_ref=depth_ref if depth_ref is not None else (init if cfg.depth_to_start else None))
+                            depth_ref=depth_ref)
         first = res.iou_start if first is None else first
         done += n
         iters += res.iterations

@@ -187,9 +187,9 @@ def test_the_depth_term_holds_to_the_jobs_start_across_passes(scene, monkeypatch
     pulled = refine_sequence(cond, faces, static, masks, only_depth, seed=0, depth_ref=behind).frames
     assert np.abs(pulled[..., 2] - behind[..., 2]).mean() < 0.05, np.abs(pulled[..., 2] - behind[..., 2]).mean()
     kept = refine_sequence(cond, faces, static, masks, only_depth, seed=0).frames  # held to its own start
+    assert np.abs(kept[..., 2] - static[..., 2]).max() < 1e-3
     with pytest.raises(ValueError):
         refine_sequence(cond, faces, static, masks, only_depth, depth_ref=behind[:3])
-    assert np.abs(kept[..., 2] - static[..., 2]).max() < 1e-3
     seen: list = []
     original = refine_sequence
 
