@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from model import dmesh
+from model.weld import weld_radius
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "official"
 
@@ -158,6 +159,26 @@ def test_weld_properties(base, data):
     mapped = inv[faces] if len(faces) else np.zeros((0, 3), np.int64)
     keep = (mapped[:, 0] != mapped[:, 1]) & (mapped[:, 1] != mapped[:, 2]) & (mapped[:, 0] != mapped[:, 2])
     assert np.array_equal(wf, mapped[keep])
+
+
+def test_weld_merges_copies_a_few_float32_steps_apart():
+    """Seam copies one or two float32 steps apart (an exporter's rounding) weld to their first occurrence, also far
+    from the origin (there, within 4 float32 steps); a vertex farther off does not, nor any copy with ``tolerance=0``."""
+    for offset in (0.0, 1.0e4):
+        v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], np.float32) + np.float32(offset)
+        once = np.nextafter(v[[1, 3]], np.float32(np.inf))
+        twice = np.nextafter(once, np.float32(np.inf))
+        apart = v[[2]] + np.float32(1e-4 if offset == 0 else 1e-2)  # beyond weld_radius: 1.4e-6, 4.8e-3
+        vv = np.concatenate([v, once, twice, apart]).astype(np.float64)  # 0-3, 4-5 (of 1, 3), 6-7 (of 4, 5), 8
+        assert (vv[4:8] != vv[[1, 3, 1, 3]]).all(axis=1).any()  # the copies really differ
+        f = np.array([[0, 1, 2], [4, 3, 2], [1, 4, 6], [8, 5, 7]])
+        wv, wf, inv = dmesh.weld(vv, f)
+        np.testing.assert_array_equal(inv, [0, 1, 2, 3, 1, 3, 1, 3, 4])
+        np.testing.assert_array_equal(wv, vv[[0, 1, 2, 3, 8]])
+        np.testing.assert_array_equal(wf, [[0, 1, 2], [1, 3, 2]])  # the last two degenerate
+        assert np.abs(wv[inv] - vv).max() <= weld_radius(vv)
+        wv0, _, inv0 = dmesh.weld(vv, f, tolerance=0.0)
+        assert len(wv0) == 9 and np.array_equal(wv0[inv0], vv)
 
 
 def test_weld_rejects_bad_faces():

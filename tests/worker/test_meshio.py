@@ -83,6 +83,24 @@ def test_uv_seams_weld_and_keep_order() -> None:
     assert len(mesh.welded_faces) == len(mesh.faces)
 
 
+def test_seam_copies_a_float32_step_apart_weld() -> None:
+    """A UV seam whose copies the exporter rounded one float32 step off (train-asset kenney_mini_male_a has 115
+    such pairs) welds as an exact one: unwelded, the model and the refinement tore the mesh open there."""
+    from model.weld import weld_radius
+    from tests.gltf_cases import AssetWriter, grid_surface
+
+    v, f, uv = grid_surface(8, seam=True)
+    v[64:] = np.nextafter(v[64:], np.float32(np.inf))  # the 8 seam copies
+    w = AssetWriter()
+    w.node(mesh=w.mesh([w.primitive(v, f, uvs=uv)]))
+    mesh = load_mesh(w.glb())
+    assert (mesh.vertices[64:] != mesh.vertices[8 * np.arange(8) + 4]).any(axis=1).all()
+    assert mesh.n_vertices == 72 and mesh.n_welded == 64
+    np.testing.assert_array_equal(mesh.weld_inverse[64:], mesh.weld_inverse[8 * np.arange(8) + 4])
+    assert np.abs(mesh.welded_vertices[mesh.weld_inverse] - mesh.vertices).max() <= weld_radius(mesh.vertices)
+    assert len(mesh.welded_faces) == len(mesh.faces)
+
+
 def test_embedded_gltf_and_strips_load() -> None:
     assert load_mesh(GOOD_CASES["embedded.gltf"]()).n_vertices == 20
     m = load_mesh(GOOD_CASES["unindexed_and_strip.glb"]())
