@@ -22,12 +22,17 @@ the whole clip and framed by its own box, as a video's first frame used as an im
 case), instead of by a camera fitted to that frame. ``--restarts N`` / ``--articulate``: the job's step
 (:func:`worker.refine.refine_for_job` from the static mesh) with N restarts and, for a frame, the part search
 of pose retargeting (what an image job runs).
+``--start model``: the bundled model's sample on the clip's masks (that seed, the preset's steps and guidance)
+is the start, and ``--job`` runs the job's step as a pipeline job does by default (start ``auto``: model or
+static mesh, whichever fits better; ``full`` refines from both). ``--log FILE`` writes each job's
+``report.refine`` runs as JSON lines (clip, seed, runs, start), for choices about the job's plan.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import json
 import sys
 import time
 from collections.abc import Iterator
@@ -86,9 +91,11 @@ def main() -> None:
                          "`full` keeps the best of several refinements (worker.refine.full_runs)")
     ap.add_argument("--articulate", action="store_true",
                     help="with --image: the job's step with the part search first (worker/pose_search.py)")
-    ap.add_argument("--start", default="static", choices=["static", "truth"],
-                    help="refine from the condition mesh (the default) or from the ground truth itself, "
-                         "--shift frames later: the precision the losses allow from a near start")
+    ap.add_argument("--start", default="static", choices=["static", "truth", "model"],
+                    help="refine from the condition mesh (the default), from the bundled model's sample on the "
+                         "clip's masks, or from the ground truth itself, --shift frames later: the precision "
+                         "the losses allow from a near start")
+    ap.add_argument("--log", type=Path, default=None, help="with --job: each job's refinement runs, JSON lines")
     ap.add_argument("--shift", type=int, default=0, help="with --start truth: frame t starts from truth t + shift")
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--threads", type=int, default=2)
@@ -96,6 +103,14 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     over = {k: ast.literal_eval(v) for k, v in (s.split("=", 1) for s in a.set)}
     cfg = settings(a.mode, **over)
+    runner = None
+    if a.start == "model":
+        from worker.pipeline import get_runner
+
+        runner = get_runner("small", "cpu")
+        if a.image:
+            raise SystemExit("--start model is for video clips")
+    log = None if a.log is None else a.log.open("w")
     rows, best = [], []
     for n, (name, rest, seq_all, faces) in enumerate(clips(a.clips)):
         if a.limit is not None and n >= a.limit:
@@ -117,17 +132,24 @@ def main() -> None:
             first = np.zeros(len(wv), np.int64)
             first[inv[::-1]] = np.arange(len(inv))[::-1]
             start = seq[np.clip(np.arange(len(seq)) + a.shift, 0, len(seq) - 1)][:, first]
-        else:
+        elif a.start == "static":
             start = np.repeat(wv[None], len(seq), axis=0)
         per_seed = []
         for seed in range(a.seeds):
+            if runner is not None:  # the model's sample is not timed: the seconds are the refinement's
+                start = runner.animate(wv, wf, masks, seed=seed).frames
             t0 = time.perf_counter()
             if a.restarts > 1 or a.articulate or a.job:
                 job = refine_for_job(wv, wf, start, masks, iou_fn, a.mode if a.job and not over else cfg,
-                                     "static" if a.start == "static" else "model",
+                                     {"static": "static", "truth": "model", "model": "auto"}[a.start],
                                      seed=seed, restarts=a.restarts,
                                      articulate=a.articulate)
                 frames = start if job.frames is None else job.frames
+                if log is not None:
+                    rep = job.report
+                    log.write(json.dumps({"clip": name, "seed": seed, "start": rep["start"], "used": rep["used"],
+                                          "start_iou": rep["start_iou"], "runs": rep["runs"]}) + "\n")
+                    log.flush()
             else:
                 frames = refine_sequence(wv, wf, start, masks, cfg, seed=seed).frames
             secs = time.perf_counter() - t0
