@@ -163,7 +163,8 @@ def test_weld_properties(base, data):
 
 def test_weld_merges_copies_a_few_float32_steps_apart():
     """Seam copies one or two float32 steps apart (an exporter's rounding) weld to their first occurrence, also far
-    from the origin (there, within 4 float32 steps); a vertex farther off does not, nor any copy with ``tolerance=0``."""
+    from the origin (there, within 4 float32 steps); a vertex farther off does not, nor any copy with
+    ``tolerance=0``."""
     for offset in (0.0, 1.0e4):
         v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], np.float32) + np.float32(offset)
         once = np.nextafter(v[[1, 3]], np.float32(np.inf))
