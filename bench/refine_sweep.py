@@ -13,7 +13,7 @@ latter (engine clips of real train-assets), report on the former.
 
 Prints one line per clip and the mean: EucD, EucD of frame 1, silhouette IoU, edge distortion, jitter (the
 result's mean per-vertex acceleration over the ground truth's: 1 moves as smoothly as the clip, video only),
-seconds.
+parts (:func:`worker.refine.part_separation`: how far touching parts come apart, 0 for one part), seconds.
 ``--seeds N`` refines each clip with the surface samples of seeds 0 … N−1 and prints the means over
 seeds, the IoU's range, and the mean of each clip's best IoU (what ``restarts`` would keep): from a far
 pose the seed moves a clip's IoU by more than most setting changes (docs/windows.md, session 11), so
@@ -47,7 +47,14 @@ from model.camera import fit_camera  # noqa: E402
 from model.silhouette import OVERSAMPLE, frame, render_framed_silhouettes, render_silhouettes, silhouette_iou  # noqa: E402
 from model.train.metrics import eucd_per_frame  # noqa: E402
 from model.weld import weld  # noqa: E402
-from worker.refine import edge_distortion, jitter, refine_for_job, refine_sequence, settings  # noqa: E402
+from worker.refine import (  # noqa: E402
+    edge_distortion,
+    jitter,
+    part_separation,
+    refine_for_job,
+    refine_sequence,
+    settings,
+)
 
 S = 128
 
@@ -155,18 +162,19 @@ def main() -> None:
             secs = time.perf_counter() - t0
             iou = float(silhouette_iou(render_framed_silhouettes(frames, wf, S).masks, masks).mean())
             e, e1 = eucd(frames[:, inv], seq, rest)
-            per_seed.append((e_static, e, e1, iou, edge_distortion(frames, wv, wf), secs, jitter(frames[:, inv], seq)))
+            per_seed.append((e_static, e, e1, iou, edge_distortion(frames, wv, wf), secs, jitter(frames[:, inv], seq),
+                             part_separation(frames, wv, wf)))
         ps = np.array(per_seed)
         rows.append(ps.mean(axis=0))
         best.append(ps[:, 3].max())
         spread = f" ({ps[:, 3].min():.3f}-{ps[:, 3].max():.3f})" if a.seeds > 1 else ""
         m = rows[-1]
         print(f"{name[:28]:28s} static {m[0]:.3f}  EucD {m[1]:.3f}  frame1 {m[2]:.3f}  IoU {m[3]:.3f}{spread}  "
-              f"edge {m[4]:.3f}  jitter {m[6]:.2f}  {m[5]:.1f} s", flush=True)
+              f"edge {m[4]:.3f}  jitter {m[6]:.2f}  parts {m[7]:.3f}  {m[5]:.1f} s", flush=True)
     m = np.mean(rows, axis=0)
     extra = f"  best-of-{a.seeds} IoU {np.mean(best):.3f}" if a.seeds > 1 else ""
     print(f"{'MEAN ' + a.mode + ' ' + str(over):28s} static {m[0]:.3f}  EucD {m[1]:.3f}  frame1 {m[2]:.3f}  "
-          f"IoU {m[3]:.3f}  edge {m[4]:.3f}  jitter {m[6]:.2f}  {m[5]:.1f} s{extra}")
+          f"IoU {m[3]:.3f}  edge {m[4]:.3f}  jitter {m[6]:.2f}  parts {m[7]:.3f}  {m[5]:.1f} s{extra}")
 
 
 if __name__ == "__main__":

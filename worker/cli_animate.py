@@ -189,7 +189,7 @@ def evaluate(
     from model.train.metrics import eucd_per_frame
     from worker.pipeline import OutputPaths, get_runner
     from worker.pipeline import animate as run
-    from worker.refine import edge_distortion, jitter
+    from worker.refine import edge_distortion, jitter, part_separation
 
     clips = sorted(p for p in clips_dir.iterdir() if (p / "mesh.glb").is_file() and (p / "gt.npz").is_file())
     if not clips:
@@ -221,6 +221,7 @@ def evaluate(
                 f"{prefix}iou": res.report["silhouette_iou"]["mean"],
                 f"{prefix}edge": edge_distortion(res.frames[:T], rest, gt["faces"]),
                 f"{prefix}jitter": jitter(res.frames[:T], seq),
+                f"{prefix}parts": part_separation(res.frames[:T], rest, gt["faces"]),
                 f"{prefix}seconds": sum(v for k, v in res.report["timings_s"].items() if "." not in k),
             }
             if prefix:
@@ -253,11 +254,12 @@ def _write_table(out: Path, rows: list[dict[str, Any]], refined: bool = False) -
 
     heads = {"eucd": "EucD", "eucd_frame1": "EucD frame 1", "iou": "silhouette IoU", "static_eucd": "static EucD",
              "static_eucd_frame1": "static frame 1", "no_rect_eucd": "no-rect. EucD",
-             "no_rect_eucd_frame1": "no-rect. frame 1", "edge": "edge distortion", "jitter": "jitter"}
+             "no_rect_eucd_frame1": "no-rect. frame 1", "edge": "edge distortion", "jitter": "jitter",
+             "parts": "part separation"}
     if refined:
         for p, name in (("mr_", "model+refine"), ("sr_", "static+refine")):
             heads |= {f"{p}eucd": f"{name} EucD", f"{p}eucd_frame1": f"{name} frame 1", f"{p}iou": f"{name} IoU",
-                      f"{p}edge": f"{name} edge dist.", f"{p}jitter": f"{name} jitter",
+                      f"{p}edge": f"{name} edge dist.", f"{p}jitter": f"{name} jitter", f"{p}parts": f"{name} parts",
                       f"{p}refine_seconds": f"{name} refine s"}
     keys = list(heads)
     mean = {k: float(np.mean([r[k] for r in rows])) for k in keys}

@@ -38,7 +38,7 @@ from model.camera import fit_camera
 from model.silhouette import FOREGROUND_THRESHOLD, FRAME_MARGIN, rasterise_sequence
 
 __all__ = ["AFTER_SEARCH_SOFTER", "MODES", "RefineResult", "RefineSettings", "acceleration", "after_search",
-           "edge_distortion", "jitter", "mesh_edges", "refine_sequence"]
+           "contact_edges", "edge_distortion", "jitter", "mesh_edges", "part_separation", "refine_sequence"]
 
 
 @dataclass(frozen=True)
@@ -86,6 +86,17 @@ class RefineSettings:
     # Frames pinned to given positions (``refine_sequence(anchor=...)``: a chained window's shared frames, which
     # the previous window has already animated), per frame times that frame's anchor weight in [0, 1].
     w_anchor: float = 100.0
+    # Separate parts that touch (a head on a neck, armour on a body: connected components of the welded mesh, in
+    # 79 of 117 train-asset families) are joined by contact edges, each vertex to its nearest vertex of another
+    # part within ``contact_radius`` (normalised units, the mesh spans [-1, 1]): the blend weights reach across
+    # them and the edge term holds up to ``contact_subset`` of them to their rest length with the mesh's edges.
+    # Without them a part moved on its own nodes, or on nodes of the body far away, and came off it (session 30).
+    # `fast` from the static mesh, GT-rendered masks (bench/refine_sweep.py), data/engine16 + data/engine48 pooled
+    # (64 clips), EucD / IoU / jitter / part separation (:func:`part_separation`): radius 0 (off) 0.196 / 0.924 /
+    # 3.60 / 0.059; 0.02 0.195 / 0.925 / 4.27 / 0.001; 0.05 0.194 / 0.922 / 4.11 / 0.001 with more edge distortion
+    # (0.033 against 0.028). On in both modes with 0.02 (`full` not tuned on its own).
+    contact_radius: float = 0.0
+    contact_subset: int = 200
     cover_tol_px: float = 0.75  # uncovered pixels closer than this to a sample cost nothing
     cover_every: int = 4  # iterations between coverage renders (nearest-sample assignments are kept)
     edge_subset: int = 400  # random mesh edges in the edge-length term
@@ -134,9 +145,10 @@ def after_search(cfg: RefineSettings) -> RefineSettings:
 
 MODES: dict[str, RefineSettings] = {
     "fast": RefineSettings(nodes=64, samples=1000, iters_global=30, iters=90, coarse=((16, 60),), cover_every=6,
-                           w_acc_points=3.0, w_boundary=10.0, frame_grad=True, w_depth=2.0, depth_to_start=True),
+                           w_acc_points=3.0, w_boundary=10.0, frame_grad=True, w_depth=2.0, depth_to_start=True,
+                           contact_radius=0.02),
     "full": RefineSettings(nodes=128, samples=2000, edge_subset=1000, iters_global=50, iters=120,
-                           coarse=((16, 100), (48, 100)), w_boundary=10.0),
+                           coarse=((16, 100), (48, 100)), w_boundary=10.0, contact_radius=0.02),
 }
 
 
@@ -180,6 +192,30 @@ def edge_distortion(seq: np.ndarray, cond: np.ndarray, faces: np.ndarray) -> flo
     return float(np.mean(np.abs(lt - l0) / l0))
 
 
+#: Contact pairs of :func:`part_separation`: vertices of two parts closer than this at rest (normalised units).
+SEPARATION_RADIUS = 0.02
+
+
+def part_separation(seq: np.ndarray, rest: np.ndarray, faces: np.ndarray, radius: float = SEPARATION_RADIUS) -> float:
+    """How far separate parts that touch in ``rest`` (N, 3) come apart in ``seq`` (T, N, 3): the mean over the
+    :func:`contact_edges` of ``rest`` (``radius`` in units of its size, the largest coordinate about its centroid)
+    of each pair's largest distance growth over the frames, in the same units; 0 for a mesh of one part. The mesh
+    is welded first (:func:`model.weld.weld`), so a seam's copies are one vertex, not two parts."""
+    from model.weld import weld
+
+    rest = np.asarray(rest, np.float64)
+    wv, wf, inv = weld(rest, faces)
+    first = np.unique(inv, return_index=True)[1]  # each welded vertex's first copy
+    rest, seq = wv, np.asarray(seq, np.float64)[:, first]
+    size = float(np.abs(rest - rest.mean(axis=0)).max()) or 1.0
+    pairs = contact_edges(rest / size, mesh_edges(wf), radius)
+    if not len(pairs):
+        return 0.0
+    g0 = np.linalg.norm(rest[pairs[:, 0]] - rest[pairs[:, 1]], axis=-1)
+    g = np.linalg.norm(seq[:, pairs[:, 0]] - seq[:, pairs[:, 1]], axis=-1)  # (T, C)
+    return float(np.mean((g - g0).max(axis=0)) / size)
+
+
 def acceleration(seq: np.ndarray) -> float:
     """Mean per-vertex |x(t+1) − 2 x(t) + x(t−1)| of ``seq`` (T, N, 3); 0 for fewer than 3 frames."""
     x = np.asarray(seq, np.float64)
@@ -209,6 +245,32 @@ def geodesic_distances(cond: np.ndarray, edges: np.ndarray, sources: np.ndarray)
     d = dijkstra(g, directed=False, indices=sources)
     eu = np.linalg.norm(cond[sources][:, None] - cond[None], axis=-1)
     return np.where(np.isfinite(d), d, 4.0 * eu + (np.nanmax(np.where(np.isfinite(d), d, np.nan)) or 0.0))
+
+
+def contact_edges(cond: np.ndarray, edges: np.ndarray, radius: float) -> np.ndarray:
+    """Pairs (C, 2) joining the connected components of the mesh (``cond`` (N, 3), its ``edges`` (E, 2)) that
+    touch: every vertex with a vertex of another component closer than ``radius``, to the nearest such vertex
+    (each pair once, the smaller index first)."""
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(cond)
+    if n < 2:
+        return np.zeros((0, 2), np.int64)
+    n_parts, part = connected_components(coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])),
+                                                    shape=(n, n)), directed=False)
+    if n_parts < 2:
+        return np.zeros((0, 2), np.int64)
+    d = cKDTree(cond).sparse_distance_matrix(cKDTree(cond), radius, output_type="ndarray")
+    a, b, dist = d["i"].astype(np.int64), d["j"].astype(np.int64), d["v"]
+    cross = part[a] != part[b]
+    a, b, dist = a[cross], b[cross], dist[cross]
+    if not len(a):
+        return np.zeros((0, 2), np.int64)
+    order = np.lexsort((b, dist, a))  # per vertex a: nearest first (ties: smaller index)
+    a, b = a[order], b[order]
+    head = np.r_[True, a[1:] != a[:-1]]
+    pairs = np.sort(np.stack([a[head], b[head]], axis=1), axis=1)
+    return np.unique(pairs, axis=0)
 
 
 def _blend_weights(dist: np.ndarray, k: int) -> np.ndarray:
@@ -303,9 +365,11 @@ class _Problem:
         # the outline term also needs each edge's faces
         self.edge_faces = _edge_faces(self.faces) if cfg.w_boundary else None
         edges = mesh_edges(self.faces) if self.edge_faces is None else self.edge_faces[0]
+        contact = contact_edges(c, edges, cfg.contact_radius) if cfg.contact_radius > 0 else np.zeros((0, 2), np.int64)
         K = max(1, min(cfg.nodes, self.N))
         self.node_idx = control_nodes(c, K)
-        dist = geodesic_distances(c, edges, self.node_idx) if len(edges) else np.linalg.norm(
+        graph = np.concatenate([edges, contact]) if len(contact) else edges
+        dist = geodesic_distances(c, graph, self.node_idx) if len(graph) else np.linalg.norm(
             c[self.node_idx][:, None] - c[None], axis=-1)
         W = _blend_weights(dist, cfg.blend)  # (N, K)
         self.W = torch.as_tensor(W, dtype=torch.float32)
@@ -317,6 +381,9 @@ class _Problem:
         self.M = len(sf)
         sub = edges[rng.choice(len(edges), size=min(cfg.edge_subset, len(edges)), replace=False)] if len(
             edges) else np.zeros((0, 2), np.int64)
+        if len(contact):  # drawn after the mesh's edges: a mesh without contacts keeps its samples
+            sub = np.concatenate([sub, contact[rng.choice(len(contact), size=min(cfg.contact_subset, len(contact)),
+                                                          replace=False)]])
         verts, inv = np.unique(sub.reshape(-1), return_inverse=True)
         self.e_local = torch.as_tensor(inv.reshape(-1, 2) + self.M)
         Wp = np.concatenate([np.einsum("mb,mbk->mk", bary, W[sf]), W[verts]])  # (P, K)
@@ -327,7 +394,8 @@ class _Problem:
         self.xp0 = torch.as_tensor(xp, dtype=torch.float32)
         l0 = np.linalg.norm(c[sub[:, 0]] - c[sub[:, 1]], axis=-1)
         self.l0 = torch.as_tensor(l0, dtype=torch.float32)
-        self.l_mean = float(l0.mean()) if l0.size else 1.0
+        n_mesh = len(sub) - min(cfg.contact_subset, len(contact)) if len(contact) else len(sub)
+        self.l_mean = float(l0[:n_mesh].mean()) if n_mesh else 1.0  # of the mesh's edges: the term's scale
         spacing = np.linalg.norm(c[self.node_idx][:, None] - c[self.node_idx][self.nbr], axis=-1)
         self.node_spacing = float(spacing.mean()) if spacing.size else 1.0
         self.anchor = None  # (A, P, 3) anchor positions of the optimisation points, (A,) weights
@@ -1032,6 +1100,8 @@ def refine_for_job(
         "start_iou": {"model": float(iou_model.mean()), "static": float(iou_static.mean())},
         "edge_distortion": {"model": edge_distortion(np.asarray(model_seq, dtype=np.float64), rest, faces),
                             "refined": edge_distortion(frames_after, rest, faces)},
+        "part_separation": {"model": part_separation(np.asarray(model_seq, dtype=np.float64), rest, faces),
+                            "refined": part_separation(frames_after, rest, faces)},
         "losses": {k: round(v, 6) for k, v in losses.items()},
     }
     if art_report is not None:

@@ -278,9 +278,10 @@ def test_eval_reports_each_clip_against_its_ground_truth(tmp_path) -> None:
     doc = json.loads((out / "eval.json").read_text())
     (row,) = doc["clips"]
     assert row["clip"] == "robot_dance" and 0.0 <= row["iou"] <= 1.0
-    for key in ("eucd", "eucd_frame1", "static_eucd", "no_rect_eucd", "edge", "jitter"):
+    for key in ("eucd", "eucd_frame1", "static_eucd", "no_rect_eucd", "edge", "jitter", "parts"):
         assert np.isfinite(row[key]) and row[key] >= 0.0, key
     assert row["static_eucd"] == pytest.approx(0.1747, abs=1e-3)  # the dev robot's (meta.json EucD_static)
     assert row["jitter"] > 0.0 and doc["ratio_to_static"] == pytest.approx(row["eucd"] / row["static_eucd"])
     assert "| jitter |" in (out / "eval.md").read_text().splitlines()[0]
+    assert "| part separation |" in (out / "eval.md").read_text().splitlines()[0]  # the robot has 63 parts
     assert (out / "robot_dance.png").is_file()

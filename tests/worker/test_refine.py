@@ -23,9 +23,11 @@ from worker.refine import (
     _blend_weights,
     _rodrigues,
     acceleration,
+    contact_edges,
     edge_distortion,
     jitter,
     mesh_edges,
+    part_separation,
     refine_for_job,
     refine_sequence,
     settings,
@@ -327,6 +329,51 @@ def test_building_blocks() -> None:
     assert edge_distortion(np.stack([v, 1.1 * v]), v, faces) == pytest.approx(0.05)
 
 
+def _body_and_head() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Two parts that touch (a capsule body, a sphere head sunk a little into its top; no shared vertex) and a
+    motion of them as one: the upper half bends, the whole sways and slides. -> rest, faces, seq (T, N, 3)."""
+    body = trimesh.creation.capsule(height=1.2, radius=0.25, count=[12, 12])
+    head = trimesh.creation.icosphere(subdivisions=2, radius=0.3)
+    head.apply_translation([0.0, 0.0, 0.6 + 0.25 + 0.27])
+    v = np.concatenate([body.vertices, head.vertices])[:, [0, 2, 1]]  # along +y
+    f = np.concatenate([body.faces, head.faces + len(body.vertices)])
+    seq = []
+    for p in np.linspace(0.0, 1.0, T):
+        x = v.copy()
+        up = x[:, 1] > 0
+        x[up] = x[up] @ _rot_z(40.0 * np.sin(2 * np.pi * p)).T
+        seq.append(x @ _rot_z(15.0 * np.sin(np.pi * p)).T + [0.4 * p, 0.0, 0.0])
+    return v, f, np.stack(seq)
+
+
+def test_contact_edges_join_touching_parts_only() -> None:
+    v, f, _ = _body_and_head()
+    c = (v - v.mean(axis=0)) / np.abs(v - v.mean(axis=0)).max()
+    e = contact_edges(c, mesh_edges(f), 0.05)
+    n_body = int(f[: len(f) - 320].max()) + 1  # the icosphere of subdivision 2 has 320 faces
+    assert len(e) and (e[:, 0] < n_body).all() and (e[:, 1] >= n_body).all()  # each joins the body to the head
+    assert (np.linalg.norm(c[e[:, 0]] - c[e[:, 1]], axis=1) < 0.05).all()
+    assert len(contact_edges(c, mesh_edges(f), 1e-4)) == 0  # nothing that close
+    box_v, box_f = _bar()
+    assert len(contact_edges(box_v, mesh_edges(box_f), 0.5)) == 0  # one part
+
+
+def test_touching_parts_stay_together() -> None:
+    """Refined from the static mesh onto the silhouettes of the two parts moving as one, the head stays on the
+    body with contact edges (``contact_radius``, on in the modes); without them it came off (session 30)."""
+    torch.set_num_threads(1)
+    v, f, seq = _body_and_head()
+    masks = render_framed_silhouettes(seq, f, S).masks
+    static = np.repeat(v[None], T, axis=0)
+    on = refine_sequence(v, f, static, masks, "fast").frames
+    off = refine_sequence(v, f, static, masks, settings("fast", contact_radius=0.0)).frames
+    sep_on, sep_off, truth = part_separation(on, v, f), part_separation(off, v, f), part_separation(seq, v, f)
+    assert truth < 1e-6
+    assert sep_on < 0.1 * sep_off, (sep_on, sep_off)  # 0.002 against 0.104 (session 30)
+    iou = silhouette_iou(render_framed_silhouettes(on, f, S).masks, masks).mean()
+    assert iou > 0.9  # 0.969
+
+
 def test_pipeline_reports_the_refinement(tmp_path) -> None:
     runner = ModelRunner.untrained("small", seed=0)
     src = tmp_path / "nodes.glb"
@@ -343,6 +390,7 @@ def test_pipeline_reports_the_refinement(tmp_path) -> None:
     assert res.report["silhouette_iou"]["mean"] == pytest.approx(kept, abs=1e-9)
     assert res.report["silhouette_iou"]["mean"] >= r["silhouette_iou_before"]["mean"] - 1e-9
     assert "refine" in res.report["timings_s"] and "refine" in seen and list(dict.fromkeys(seen)) == list(STAGES)
+    assert set(r["part_separation"]) == {"model", "refined"} and min(r["part_separation"].values()) >= 0.0
     off = animate(src, video, AnimateParams(steps=2, preview=False, refine="off"), tmp_path / "o.glb", runner=runner)
     assert off.report["refine"] is None
 
