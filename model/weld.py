@@ -61,10 +61,10 @@ def weld(vertices: np.ndarray, faces: np.ndarray,
     vertices: (N, 3) float; faces: (F, 3) int indices into ``vertices``.
     Returns ``(welded_vertices (M, 3), welded_faces (F', 3) int64, inverse (N,) int64)`` where
     ``welded_vertices[inverse]`` is ``vertices`` to within :func:`weld_radius` (exactly with ``tolerance=0``):
-    every vertex closer than that to another is welded to it (transitively), a group at its first
-    occurrence's position. Welded vertices keep the order of their first occurrence, faces keep their order
-    and orientation, and faces that become degenerate (a repeated index) are dropped. Equality is by value
-    (``-0.0 == 0.0``; NaN never welds).
+    every vertex closer than that to another is welded to it (through each vertex's nearest ones within that
+    distance, transitively: :func:`_weld_near`), a group at its first occurrence's position. Welded vertices
+    keep the order of their first occurrence, faces keep their order and orientation, and faces that become
+    degenerate (a repeated index) are dropped. Equality is by value (``-0.0 == 0.0``; NaN never welds).
     """
     v = np.asarray(vertices)
     if v.ndim != 2 or v.shape[1] != 3:
