@@ -201,19 +201,28 @@ def part_separation(seq: np.ndarray, rest: np.ndarray, faces: np.ndarray, radius
     :func:`contact_edges` of ``rest`` (``radius`` in units of its size, the largest coordinate about its centroid)
     of each pair's largest distance growth over the frames, in the same units; 0 for a mesh of one part. The mesh
     is welded first (:func:`model.weld.weld`), so a seam's copies are one vertex, not two parts."""
+    return _separation_of(rest, faces, radius)(seq)
+
+
+def _separation_of(rest: np.ndarray, faces: np.ndarray, radius: float = SEPARATION_RADIUS) -> Any:
+    """:func:`part_separation` of ``rest`` and ``faces`` as a function of ``seq``: the weld and the contact pairs
+    are found once for all the sequences scored against the same mesh."""
     from model.weld import weld
 
-    rest = np.asarray(rest, np.float64)
-    wv, wf, inv = weld(rest, faces)
+    wv, wf, inv = weld(np.asarray(rest, np.float64), faces)
     first = np.unique(inv, return_index=True)[1]  # each welded vertex's first copy
-    rest, seq = wv, np.asarray(seq, np.float64)[:, first]
-    size = float(np.abs(rest - rest.mean(axis=0)).max()) or 1.0
-    pairs = contact_edges(rest / size, mesh_edges(wf), radius)
-    if not len(pairs):
-        return 0.0
-    g0 = np.linalg.norm(rest[pairs[:, 0]] - rest[pairs[:, 1]], axis=-1)
-    g = np.linalg.norm(seq[:, pairs[:, 0]] - seq[:, pairs[:, 1]], axis=-1)  # (T, C)
-    return float(np.mean((g - g0).max(axis=0)) / size)
+    size = float(np.abs(wv - wv.mean(axis=0)).max()) or 1.0
+    pairs = contact_edges(wv / size, mesh_edges(wf), radius)
+    g0 = np.linalg.norm(wv[pairs[:, 0]] - wv[pairs[:, 1]], axis=-1)
+
+    def of(seq: np.ndarray) -> float:
+        if not len(pairs):
+            return 0.0
+        x = np.asarray(seq, np.float64)[:, first[pairs]]  # (T, C, 2, 3)
+        g = np.linalg.norm(x[:, :, 0] - x[:, :, 1], axis=-1)  # (T, C)
+        return float(np.mean((g - g0).max(axis=0)) / size)
+
+    return of
 
 
 def acceleration(seq: np.ndarray) -> float:
@@ -260,7 +269,8 @@ def contact_edges(cond: np.ndarray, edges: np.ndarray, radius: float) -> np.ndar
                                                     shape=(n, n)), directed=False)
     if n_parts < 2:
         return np.zeros((0, 2), np.int64)
-    d = cKDTree(cond).sparse_distance_matrix(cKDTree(cond), radius, output_type="ndarray")
+    tree = cKDTree(cond)
+    d = tree.sparse_distance_matrix(tree, radius, output_type="ndarray")
     a, b, dist = d["i"].astype(np.int64), d["j"].astype(np.int64), d["v"]
     cross = part[a] != part[b]
     a, b, dist = a[cross], b[cross], dist[cross]
@@ -381,6 +391,7 @@ class _Problem:
         self.M = len(sf)
         sub = edges[rng.choice(len(edges), size=min(cfg.edge_subset, len(edges)), replace=False)] if len(
             edges) else np.zeros((0, 2), np.int64)
+        n_mesh = len(sub)  # the edge term's scale is the mesh edges' mean length, without the contacts
         if len(contact):  # drawn after the mesh's edges: a mesh without contacts keeps its samples
             sub = np.concatenate([sub, contact[rng.choice(len(contact), size=min(cfg.contact_subset, len(contact)),
                                                           replace=False)]])
@@ -394,8 +405,7 @@ class _Problem:
         self.xp0 = torch.as_tensor(xp, dtype=torch.float32)
         l0 = np.linalg.norm(c[sub[:, 0]] - c[sub[:, 1]], axis=-1)
         self.l0 = torch.as_tensor(l0, dtype=torch.float32)
-        n_mesh = len(sub) - min(cfg.contact_subset, len(contact)) if len(contact) else len(sub)
-        self.l_mean = float(l0[:n_mesh].mean()) if n_mesh else 1.0  # of the mesh's edges: the term's scale
+        self.l_mean = float(l0[:n_mesh].mean()) if n_mesh else 1.0
         spacing = np.linalg.norm(c[self.node_idx][:, None] - c[self.node_idx][self.nbr], axis=-1)
         self.node_spacing = float(spacing.mean()) if spacing.size else 1.0
         self.anchor = None  # (A, P, 3) anchor positions of the optimisation points, (A,) weights
@@ -1086,6 +1096,7 @@ def refine_for_job(
                 break
         art_report["iou"]["polish"] = polish
     used = bool(iou_after.mean() >= iou_model.mean())
+    separation = _separation_of(rest, faces)
     report = {
         "mode": mode if isinstance(mode, str) else "custom",
         "start": chosen,
@@ -1100,8 +1111,7 @@ def refine_for_job(
         "start_iou": {"model": float(iou_model.mean()), "static": float(iou_static.mean())},
         "edge_distortion": {"model": edge_distortion(np.asarray(model_seq, dtype=np.float64), rest, faces),
                             "refined": edge_distortion(frames_after, rest, faces)},
-        "part_separation": {"model": part_separation(np.asarray(model_seq, dtype=np.float64), rest, faces),
-                            "refined": part_separation(frames_after, rest, faces)},
+        "part_separation": {"model": separation(model_seq), "refined": separation(frames_after)},
         "losses": {k: round(v, 6) for k, v in losses.items()},
     }
     if art_report is not None:
