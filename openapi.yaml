@@ -235,12 +235,15 @@ paths:
                   type: string
                 refine_start:
                   default: auto
-                  description: Refine from the model's output, the static mesh, or
-                    whichever fits the video better.
+                  description: 'Refine from the model''s output, the static mesh,
+                    or whichever fits the video better; track: from the static mesh,
+                    tracked outwards in time from the frame it fits (about 4x the
+                    time).'
                   enum:
                   - auto
                   - model
                   - static
+                  - track
                   type: string
               additionalProperties: false
   /jobs/{job_id}:
@@ -899,9 +902,11 @@ components:
           - auto
           - model
           - static
+          - track
           title: Refine Start
-          description: Refine from the model's output, the static mesh, or whichever
-            fits the video better.
+          description: 'Refine from the model''s output, the static mesh, or whichever
+            fits the video better; track: from the static mesh, tracked outwards in
+            time from the frame it fits (about 4x the time).'
           default: auto
       additionalProperties: false
       type: object

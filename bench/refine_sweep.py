@@ -22,6 +22,8 @@ the whole clip and framed by its own box, as a video's first frame used as an im
 case), instead of by a camera fitted to that frame. ``--restarts N`` / ``--articulate``: the job's step
 (:func:`worker.refine.refine_for_job` from the static mesh) with N restarts and, for a frame, the part search
 of pose retargeting (what an image job runs).
+``--start track``: the job's step with ``refine_start=track`` (the static mesh, refined outwards in time from the
+frame it fits best, worker/track.py), with ``--mode``'s settings or the ``--set`` ones.
 ``--start model``: the bundled model's sample on the clip's masks (that seed, the preset's steps and guidance)
 is the start, and ``--job`` runs the job's step as a pipeline job does by default (start ``auto``: model or
 static mesh, whichever fits better; ``full`` refines from both). ``--log FILE`` writes each job's
@@ -98,10 +100,11 @@ def main() -> None:
                          "`full` keeps the best of several refinements (worker.refine.full_runs)")
     ap.add_argument("--articulate", action="store_true",
                     help="with --image: the job's step with the part search first (worker/pose_search.py)")
-    ap.add_argument("--start", default="static", choices=["static", "truth", "model"],
+    ap.add_argument("--start", default="static", choices=["static", "truth", "model", "track"],
                     help="refine from the condition mesh (the default), from the bundled model's sample on the "
-                         "clip's masks, or from the ground truth itself, --shift frames later: the precision "
-                         "the losses allow from a near start")
+                         "clip's masks, from the ground truth itself, --shift frames later: the precision "
+                         "the losses allow from a near start, or from the condition mesh tracked out from its "
+                         "key frame (the job's step with refine_start=track, worker/track.py)")
     ap.add_argument("--log", type=Path, default=None, help="with --job: each job's refinement runs, JSON lines")
     ap.add_argument("--shift", type=int, default=0, help="with --start truth: frame t starts from truth t + shift")
     ap.add_argument("--limit", type=int, default=None)
@@ -139,16 +142,16 @@ def main() -> None:
             first = np.zeros(len(wv), np.int64)
             first[inv[::-1]] = np.arange(len(inv))[::-1]
             start = seq[np.clip(np.arange(len(seq)) + a.shift, 0, len(seq) - 1)][:, first]
-        elif a.start == "static":
+        elif a.start in ("static", "track"):
             start = np.repeat(wv[None], len(seq), axis=0)
         per_seed = []
         for seed in range(a.seeds):
             if runner is not None:  # the model's sample is not timed: the seconds are the refinement's
                 start = runner.animate(wv, wf, masks, seed=seed).frames
             t0 = time.perf_counter()
-            if a.restarts > 1 or a.articulate or a.job:
+            if a.restarts > 1 or a.articulate or a.job or a.start == "track":
                 job = refine_for_job(wv, wf, start, masks, iou_fn, a.mode if a.job and not over else cfg,
-                                     {"static": "static", "truth": "model", "model": "auto"}[a.start],
+                                     {"static": "static", "truth": "model", "model": "auto", "track": "track"}[a.start],
                                      seed=seed, restarts=a.restarts,
                                      articulate=a.articulate)
                 frames = start if job.frames is None else job.frames

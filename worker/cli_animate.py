@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -90,7 +91,7 @@ def animate(
     preview: Annotated[bool, typer.Option(help="Write the preview MP4.")] = True,
     refine: Annotated[str | None, typer.Option(help="Silhouette refinement: off, fast or full (default off).")] = None,
     refine_start: Annotated[
-        str | None, typer.Option(help="Refine from: auto, model or static (default: auto).")
+        str | None, typer.Option(help="Refine from: auto, model, static or track (default: auto).")
     ] = None,
     weights: Annotated[Path | None, typer.Option(help="Model weights (default: the bundled small model).")] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
@@ -171,11 +172,15 @@ def evaluate(
     image: Annotated[
         bool, typer.Option("--image", help="Pose retargeting: each clip's first video frame as the image.")
     ] = False,
+    track: Annotated[
+        bool, typer.Option("--track", help="A third refined column: refine_start=track (docs/refine.md).")
+    ] = False,
 ) -> None:
     """Run the pipeline on every clip and write a markdown table, per-clip PNG strips and a JSON summary.
 
     Columns: the model alone, the model then refinement, and refinement starting from the static mesh
-    (``--refine off`` leaves out the two refined runs). ``--image``: pose retargeting instead, the
+    (``--refine off`` leaves out the refined runs; ``--track`` adds refinement tracked out from the frame the
+    static mesh fits, ``refine_start=track``). ``--image``: pose retargeting instead, the
     clip's first video frame as a PNG; the posed mesh's silhouette IoU with that frame, without and
     with refinement (``image.md``, ``image.json``).
     """
@@ -199,6 +204,9 @@ def evaluate(
     if refine != "off":
         variants["mr_"] = _params(seed=seed, steps=steps, refine=refine, refine_start="model", preview=False)
         variants["sr_"] = _params(seed=seed, steps=steps, refine=refine, refine_start="static", preview=False)
+        if track:
+            variants["tr_"] = _params(seed=seed, steps=steps, refine=refine, refine_start="track", preview=False)
+    refined = [p for p in REFINED if p[0] in variants]
     rows = []
     for clip in clips:
         gt = np.load(clip / "gt.npz")
@@ -239,28 +247,29 @@ def evaluate(
                 _strip(out / f"{clip.name}.png", res, gt)
         rows.append(row)
         line = f"{clip.name}: EucD model {row['eucd']:.4f}"
-        if refine != "off":
-            line += f", model+refine {row['mr_eucd']:.4f}, static+refine {row['sr_eucd']:.4f}"
+        line += "".join(f", {name} {row[p + 'eucd']:.4f}" for p, name in refined)
         line += f" (static {row['static_eucd']:.4f}); IoU model {row['iou']:.3f}"
-        if refine != "off":
-            line += f", model+refine {row['mr_iou']:.3f}, static+refine {row['sr_iou']:.3f}"
+        line += "".join(f", {name} {row[p + 'iou']:.3f}" for p, name in refined)
         typer.echo(line)
-    _write_table(out, rows, refined=refine != "off")
+    _write_table(out, rows, refined=refined)
     typer.echo(f"wrote {out / 'eval.md'} and {out / 'eval.json'}")
 
 
-def _write_table(out: Path, rows: list[dict[str, Any]], refined: bool = False) -> None:
+#: The refined columns of ``rdmesh eval``: (key prefix, name).
+REFINED = (("mr_", "model+refine"), ("sr_", "static+refine"), ("tr_", "track+refine"))
+
+
+def _write_table(out: Path, rows: list[dict[str, Any]], refined: Sequence[tuple[str, str]] = ()) -> None:
     import numpy as np
 
     heads = {"eucd": "EucD", "eucd_frame1": "EucD frame 1", "iou": "silhouette IoU", "static_eucd": "static EucD",
              "static_eucd_frame1": "static frame 1", "no_rect_eucd": "no-rect. EucD",
              "no_rect_eucd_frame1": "no-rect. frame 1", "edge": "edge distortion", "jitter": "jitter",
              "parts": "part separation"}
-    if refined:
-        for p, name in (("mr_", "model+refine"), ("sr_", "static+refine")):
-            heads |= {f"{p}eucd": f"{name} EucD", f"{p}eucd_frame1": f"{name} frame 1", f"{p}iou": f"{name} IoU",
-                      f"{p}edge": f"{name} edge dist.", f"{p}jitter": f"{name} jitter", f"{p}parts": f"{name} parts",
-                      f"{p}refine_seconds": f"{name} refine s"}
+    for p, name in refined:
+        heads |= {f"{p}eucd": f"{name} EucD", f"{p}eucd_frame1": f"{name} frame 1", f"{p}iou": f"{name} IoU",
+                  f"{p}edge": f"{name} edge dist.", f"{p}jitter": f"{name} jitter", f"{p}parts": f"{name} parts",
+                  f"{p}refine_seconds": f"{name} refine s"}
     keys = list(heads)
     mean = {k: float(np.mean([r[k] for r in rows])) for k in keys}
     lines = ["| clip | " + " | ".join(heads[k] for k in keys) + " |", "|" + " --- |" * (len(keys) + 1)]
@@ -269,10 +278,9 @@ def _write_table(out: Path, rows: list[dict[str, Any]], refined: bool = False) -
     ratio = mean["eucd"] / mean["static_eucd"] if mean["static_eucd"] else float("nan")
     lines += ["", f"Mean EucD / static baseline: model {ratio:.3f}"]
     ratios = {"model": ratio}
-    if refined:
-        for p, name in (("mr_", "model+refine"), ("sr_", "static+refine")):
-            ratios[name] = mean[f"{p}eucd"] / mean["static_eucd"] if mean["static_eucd"] else float("nan")
-            lines[-1] += f", {name} {ratios[name]:.3f}"
+    for p, name in refined:
+        ratios[name] = mean[f"{p}eucd"] / mean["static_eucd"] if mean["static_eucd"] else float("nan")
+        lines[-1] += f", {name} {ratios[name]:.3f}"
     lines[-1] += "."
     out.mkdir(parents=True, exist_ok=True)
     (out / "eval.md").write_text("\n".join(lines) + "\n")

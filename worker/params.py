@@ -58,8 +58,9 @@ class AnimateParams(BaseModel):
     refine: Literal["off", "fast", "full"] = Field(
         "off", description="Test-time silhouette refinement of the model's output (docs/refine.md)."
     )
-    refine_start: Literal["auto", "model", "static"] = Field(
-        "auto", description="Refine from the model's output, the static mesh, or whichever fits the video better."
+    refine_start: Literal["auto", "model", "static", "track"] = Field(
+        "auto", description="Refine from the model's output, the static mesh, or whichever fits the video better;"
+        " track: from the static mesh, tracked outwards in time from the frame it fits (about 4x the time)."
     )
 
     @field_validator("chroma")

@@ -925,6 +925,8 @@ def full_runs(chosen: str, auto: bool) -> list[tuple[str, int]]:
     0.895 / 0.896 -> 0.904 / 0.904 / 0.905 from the static mesh; ``bench_refine.py``'s ``full`` 31.1 -> about
     42 s, inside issue 9's 60 s (docs/refine.md, session 28).
     """
+    if chosen == "track":  # the tracking is its own search over starts, at about 4 refinements' cost
+        return [("track", 0)]
     other = "static" if chosen == "model" else "model"
     return [(chosen, 0), (other, 0) if auto else (chosen, 1)]
 
@@ -958,7 +960,9 @@ def refine_for_job(
     ``cond`` (N, 3) and ``faces`` are the mesh the model animated (the proxy when there is one),
     ``model_seq`` (T, N, 3) its output, ``masks`` (T, S, S) the framed video silhouettes and ``iou_fn(seq)``
     the job's own per-frame silhouette IoU (T,). ``start``: ``"model"``, ``"static"`` (the condition mesh
-    at every frame) or ``"auto"`` (whichever of the two has the higher mean IoU). The refined sequence
+    at every frame), ``"track"`` (the static mesh, refined outwards in time from the frame it fits best:
+    :func:`worker.track.track_sequence`; ``full`` then refines that one start) or ``"auto"`` (whichever of
+    the model and the static mesh has the higher mean IoU). The refined sequence
     is kept only when its mean IoU is at least the model's; otherwise the model's output stays.
     ``rest`` (N, 3): the shape the rigidity terms keep and the edge distortion is measured against
     (default ``cond``). A chained window is conditioned on the previous window's pose but keeps the
@@ -983,7 +987,8 @@ def refine_for_job(
     iou_static = np.asarray(iou_fn(static), dtype=np.float64)
     better = "static" if iou_static.mean() > iou_model.mean() else "model"
     chosen = better if start == "auto" else start
-    starts_of = {"model": np.asarray(model_seq, dtype=np.float64), "static": static}
+    # "track": the static mesh, refined outwards in time from the frame it fits (worker/track.py)
+    starts_of = {"model": np.asarray(model_seq, dtype=np.float64), "static": static, "track": static}
     init = starts_of[chosen]
     rest = np.asarray(cond if rest is None else rest, dtype=np.float64)
     n = max(1, int(restarts))
@@ -1033,6 +1038,7 @@ def refine_for_job(
             lambda f: progress(share + (1.0 - share - tail) * (k + f) / runs_n))
 
     res, iou_after, restart_iou, runs = None, None, [], []
+    track_report: dict[str, Any] = {}
 
     def run_stage(name_j: str, start_k: str, x: np.ndarray, settings_j: RefineSettings,
                   seed_k: int) -> tuple[RefineResult, np.ndarray]:
@@ -1040,8 +1046,17 @@ def refine_for_job(
         nonlocal iterations
         t_run = time.perf_counter()
         # depth held to the plan's start, not to the stage before (``RefineSettings.depth_to_start``)
-        r = refine_sequence(rest, faces, x, masks, settings_j, seed=seed_k, progress=part_of(len(runs)),
-                            anchor=anchor, depth_ref=starts_of[start_k] if settings_j.depth_to_start else None)
+        depth_ref = starts_of[start_k] if settings_j.depth_to_start else None
+        if start_k == "track" and x is starts_of["track"]:  # the plan's first stage from that start
+            from worker.track import track_sequence
+
+            r, tracked = track_sequence(rest, faces, x, masks, settings_j, seed=seed_k, progress=part_of(len(runs)),
+                                        anchor=anchor, depth_ref=depth_ref)
+            track_report.update(tracked)
+            iterations += tracked["iterations"] - r.iterations  # every phase's, not the last one's only
+        else:
+            r = refine_sequence(rest, faces, x, masks, settings_j, seed=seed_k, progress=part_of(len(runs)),
+                                anchor=anchor, depth_ref=depth_ref)
         iou_r = np.asarray(iou_fn(r.frames), dtype=np.float64)
         runs.append({"settings": name_j, "start": start_k, "seed": seed_k, "iou": round(float(iou_r.mean()), 4),
                      "seconds": round(time.perf_counter() - t_run, 3)})
@@ -1116,6 +1131,8 @@ def refine_for_job(
     }
     if art_report is not None:
         report["articulate"] = art_report
+    if track_report:
+        report["track"] = track_report
     return JobRefinement(frames=frames_after if used else None, report=report)
 
 
