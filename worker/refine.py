@@ -1009,7 +1009,7 @@ def refine_for_job(
         share, tail = 0.4, 0.15
         # From both starts when the choice is automatic: the search is greedy, so where it ends depends on
         # where it begins, and the two starts often fit about as badly (dev robot: 0.25 and 0.24).
-        starts = starts_of if start == "auto" else {chosen: init}
+        starts = {k: starts_of[k] for k in ("model", "static")} if start == "auto" else {chosen: init}
         runs = {}
         for i, (name, x) in enumerate(starts.items()):
             a, b = share * i / len(starts), share * (i + 1) / len(starts)
