@@ -162,6 +162,10 @@ def animate(
     typer.echo(f"wrote {result.paths.report}")
 
 
+#: The refined columns of ``rdmesh eval``: (key prefix, name).
+REFINED = (("mr_", "model+refine"), ("sr_", "static+refine"), ("tr_", "track+refine"))
+
+
 def evaluate(
     clips_dir: Annotated[Path, typer.Argument(help="Folders in the dev-clip format (mesh.glb, video.mp4, gt.npz).")],
     out: Annotated[Path, typer.Option("-o", "--out", help="Report directory.")] = Path("out/eval"),
@@ -253,10 +257,6 @@ def evaluate(
         typer.echo(line)
     _write_table(out, rows, refined=refined)
     typer.echo(f"wrote {out / 'eval.md'} and {out / 'eval.json'}")
-
-
-#: The refined columns of ``rdmesh eval``: (key prefix, name).
-REFINED = (("mr_", "model+refine"), ("sr_", "static+refine"), ("tr_", "track+refine"))
 
 
 def _write_table(out: Path, rows: list[dict[str, Any]], refined: Sequence[tuple[str, str]] = ()) -> None:

@@ -1041,19 +1041,19 @@ def refine_for_job(
     track_report: dict[str, Any] = {}
 
     def run_stage(name_j: str, start_k: str, x: np.ndarray, settings_j: RefineSettings,
-                  seed_k: int) -> tuple[RefineResult, np.ndarray]:
-        """One refinement of the plan, scored by the job's IoU and listed in ``runs``."""
+                  seed_k: int, track: bool = False) -> tuple[RefineResult, np.ndarray]:
+        """One refinement of the plan (``track``: tracked out from the key frame, worker/track.py), scored by the
+        job's IoU and listed in ``runs``."""
         nonlocal iterations
         t_run = time.perf_counter()
         # depth held to the plan's start, not to the stage before (``RefineSettings.depth_to_start``)
         depth_ref = starts_of[start_k] if settings_j.depth_to_start else None
-        if start_k == "track" and x is starts_of["track"]:  # the plan's first stage from that start
+        if track:
             from worker.track import track_sequence
 
             r, tracked = track_sequence(rest, faces, x, masks, settings_j, seed=seed_k, progress=part_of(len(runs)),
                                         anchor=anchor, depth_ref=depth_ref)
             track_report.update(tracked)
-            iterations += tracked["iterations"] - r.iterations  # every phase's, not the last one's only
         else:
             r = refine_sequence(rest, faces, x, masks, settings_j, seed=seed_k, progress=part_of(len(runs)),
                                 anchor=anchor, depth_ref=depth_ref)
@@ -1064,8 +1064,10 @@ def refine_for_job(
         return r, iou_r
 
     for start_k, x, seed_k, chain in plan:
-        for name_j, settings_j in chain:
-            r, iou_r = run_stage(name_j, start_k, x, settings_j, seed_k)
+        for j, (name_j, settings_j) in enumerate(chain):
+            # "track": the plan's first stage from the static mesh is tracked (a searched pose is refined as it is)
+            r, iou_r = run_stage(name_j, start_k, x, settings_j, seed_k,
+                                 track=start_k == "track" and j == 0 and not articulate)
             x = r.frames
             if iou_after is None or iou_r.mean() > iou_after.mean():
                 res, iou_after, chosen = r, iou_r, start_k

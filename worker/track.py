@@ -24,6 +24,7 @@ IoU 0.850 → 0.902.
 
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 from typing import Any
 
@@ -91,7 +92,8 @@ def track_sequence(
     radii: tuple[int, ...] = TRACK_RADII,
 ) -> tuple[RefineResult, dict[str, Any]]:
     """:func:`~worker.refine.refine_sequence` of ``init`` (T, N, 3), tracked out from the key frame (module
-    docstring) -> (the last phase's result, ``{"key_frame", "radii", "iterations"}``).
+    docstring) -> (the last phase's frames, with the first phase's start IoU and every phase's iterations and
+    time; ``{"key_frame", "radii", "iterations"}``).
 
     ``anchor`` (a chained window's shared frames, the first A): the key frame is then frame 0, since those
     frames are already animated, and they stay held to the anchor with its own weights in every phase.
@@ -101,7 +103,8 @@ def track_sequence(
     T = init.shape[0]
     k = 0 if anchor is not None else key_frame(cond, faces, masks)[0]
     steps = [r for r in radii if r < T - 1] + [T]
-    cur, held, res, iterations = init, None, None, 0
+    t0 = time.perf_counter()
+    cur, held, res, iterations, iou_start = init, None, None, 0, None
     for i, r in enumerate(steps):
         w = np.zeros(T) if held is None else held.astype(np.float64)
         frames = cur.copy()
@@ -113,7 +116,10 @@ def track_sequence(
         res = refine_sequence(cond, faces, cur, masks, cfg if i == 0 else replace(cfg, iters_global=0), seed=seed,
                               progress=part, anchor=None if not w.any() else (frames, w), depth_ref=depth_ref)
         iterations += res.iterations
+        iou_start = res.iou_start if iou_start is None else iou_start
         held = np.abs(np.arange(T) - k) <= r
         cur = fill(res.frames, held)
     assert res is not None
+    # the last phase's result, with the whole tracking's start IoU, iterations and time
+    res = replace(res, iou_start=iou_start, iterations=iterations, seconds=time.perf_counter() - t0)
     return res, {"key_frame": k, "radii": steps, "iterations": iterations}
