@@ -7,7 +7,9 @@ motion at half its amplitude. ``full`` runs several refinements there and keeps 
 Prints, per mode, the median wall time of ``--runs`` runs (with ``--threads`` torch and numba threads), the
 process CPU time, the iterations run, the silhouette IoU after, and each refinement of the stage.
 
-    .venv/bin/python bench/bench_refine.py [--threads 2] [--runs 3] [--modes fast,full]
+    .venv/bin/python bench/bench_refine.py [--threads 2] [--runs 3] [--modes fast,full] [--start track]
+
+``--start`` is the job's ``refine_start`` (``auto`` by default; ``track``: worker/track.py, from the static mesh).
 
 Acceptance: median extra time <= 15 s (fast) and <= 60 s (full) on 2 cores.
 """
@@ -54,6 +56,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--modes", default="fast,full")
+    ap.add_argument("--start", default="auto", choices=["auto", "model", "static", "track"])
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     import numba
@@ -76,14 +79,14 @@ def main() -> None:
         return float(iou_fn(x).mean())
 
     refine_sequence(cond, faces, static[:4], masks[:4], "fast")  # warm-up: numba compilation, torch init
-    out = {"vertices": int(cond.shape[0]), "frames": int(seq.shape[0]), "threads": args.threads,
+    out = {"vertices": int(cond.shape[0]), "frames": int(seq.shape[0]), "threads": args.threads, "start": args.start,
            "load_average_1min": os.getloadavg()[0], "iou_static": iou(static), "iou_model": iou(model_seq),
            "modes": {}}
     for mode in args.modes.split(","):
         walls, cpus, res = [], [], None
         for _ in range(args.runs):
             w, c = time.perf_counter(), time.process_time()
-            res = refine_for_job(cond, faces, model_seq, masks, iou_fn, mode, "auto")
+            res = refine_for_job(cond, faces, model_seq, masks, iou_fn, mode, args.start)
             walls.append(time.perf_counter() - w)
             cpus.append(time.process_time() - c)
         rep = res.report

@@ -38,7 +38,8 @@ from model.camera import fit_camera
 from model.silhouette import FOREGROUND_THRESHOLD, FRAME_MARGIN, rasterise_sequence
 
 __all__ = ["AFTER_SEARCH_SOFTER", "MODES", "RefineResult", "RefineSettings", "acceleration", "after_search",
-           "contact_edges", "edge_distortion", "jitter", "mesh_edges", "part_separation", "refine_sequence"]
+           "contact_edges", "edge_distortion", "jitter", "mesh_edges", "part_separation",
+           "refine_sequence"]
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,9 @@ class RefineSettings:
     lr_global_rot: float = 0.0
     lr_global_roll: float = 0.05
     lr_global_trans: float = 0.04
+    # The framing's scale (log) when the view is fixed (``refine_sequence(context=...)``): the fixed view is the
+    # clip's as it starts, and while frames not refined yet stand in their start pose its box is not the video's.
+    lr_zoom: float = 0.01
     w_out: float = 1.0
     w_cov: float = 1.0
     w_edge: float = 60.0
@@ -353,6 +357,40 @@ class _Masks:
                    soft=torch.as_tensor(np.clip(masks, 0.0, 1.0).astype(np.float32))[:, None])
 
 
+@dataclass(frozen=True)
+class _View:
+    """The camera and framing of a sequence (DESIGN.md §3), in the normalised units of its condition mesh."""
+
+    R: np.ndarray  # (3, 3) world -> camera rotation
+    pos: np.ndarray  # (3,) camera position
+    f: float  # focal length, camera pixels
+    cxy: np.ndarray  # (2,) principal point
+    near: float
+    a: float  # framing: framed pixel = a * camera pixel + b
+    b: np.ndarray  # (2,)
+
+
+def _view_of(x: np.ndarray, S: int) -> tuple[_View, np.ndarray]:
+    """The camera of :func:`~model.camera.fit_camera` for the sequence ``x`` (T, N, 3), and the framing that maps
+    the square box around the union bounding box of the projections (side × FRAME_MARGIN) onto the S × S frame:
+    closed form from the boxes, the rule that framed the video's masks -> (the view, camera pixels (T, N, 2))."""
+    cam = fit_camera(x, size=(S, S))
+    v = _View(R=cam.rotation(), pos=np.asarray(cam.position), f=cam.focal[0], cxy=np.asarray(cam.principal_point),
+             near=cam.near, a=1.0, b=np.zeros(2))
+    pixels = _camera_pixels(v, x)
+    uv = np.ascontiguousarray(pixels.reshape(-1, 2).T)  # rows reduce far faster than columns (fit_camera)
+    lo, hi = uv.min(axis=1), uv.max(axis=1)
+    side = max(float((hi - lo).max()) * FRAME_MARGIN, 1e-9)
+    a = S / side
+    return replace(v, a=a, b=-a * (0.5 * (lo + hi) - 0.5 * side)), pixels
+
+
+def _camera_pixels(v: _View, x: np.ndarray) -> np.ndarray:
+    pc = (x - v.pos) @ v.R.T
+    d = np.maximum(-pc[..., 2], v.near)
+    return np.stack([v.cxy[0] + v.f * pc[..., 0] / d, v.cxy[1] - v.f * pc[..., 1] / d], -1)
+
+
 class _Problem:
     """The fixed data of one refinement (normalised units): nodes, weights, optimisation points, camera, masks.
 
@@ -363,7 +401,7 @@ class _Problem:
 
     def __init__(self, cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: _Masks,
                  cfg: RefineSettings, seed: int, anchor: tuple[np.ndarray, np.ndarray] | None = None,
-                 depth_ref: np.ndarray | None = None) -> None:
+                 depth_ref: np.ndarray | None = None, context: np.ndarray | None = None) -> None:
         self.centre = cond.mean(axis=0)
         self.scale = float(np.abs(cond - self.centre).max()) or 1.0
         c = (cond - self.centre) / self.scale
@@ -421,31 +459,26 @@ class _Problem:
             (np.asarray(depth_ref, dtype=np.float64)[:, self.node_idx, 2] - self.centre[2]) / self.scale,
             dtype=torch.float32)
         self.c0 = self.x0.mean(dim=1)  # (T, 3) centroid of each start frame
+        # When these frames are part of a clip (the rest of it: ``context``), the view of the whole clip as it
+        # starts, held fixed. Refitted over the whole clip at each refit, the tracking (worker/track.py) took 1.3 ×
+        # as long for the same figures (data/engine16, `fast`: EucD 0.154 against 0.157, IoU 0.916 against 0.925).
+        self.zoom = 1.0  # the fixed framing's scale (the optimised ``g_zoom``, exponentiated)
+        self.fixed = None if context is None else _view_of(np.concatenate(
+            [x0, (np.asarray(context, dtype=np.float64) - self.centre) / self.scale]), self.S)[0]
         self.refit(x0)
 
     def refit(self, x: np.ndarray) -> np.ndarray:
-        """The video's camera and framing for the sequence ``x`` (T, N, 3), as DESIGN.md §3 makes them.
-
-        The camera is :func:`~model.camera.fit_camera` of ``x``; the framing is the similarity that maps
-        the square box around the union bounding box of the projections (side × FRAME_MARGIN) onto the
-        S × S frame: closed form from the boxes, the rule that framed the video's masks.
+        """The video's camera and framing for the sequence ``x`` (T, N, 3), as DESIGN.md §3 makes them
+        (:func:`_view_of`), or the fixed view of the clip they are part of.
         Returns the camera pixels (T, N, 2) of ``x``, before the framing.
         """
-        cam = fit_camera(x, size=(self.S, self.S))
-        self.R, self.pos = cam.rotation(), np.asarray(cam.position)
-        self.f, self.cxy, self.near = cam.focal[0], np.asarray(cam.principal_point), cam.near
-        pixels = self._camera_pixels(x)
-        uv = np.ascontiguousarray(pixels.reshape(-1, 2).T)  # rows reduce far faster than columns (fit_camera)
-        lo, hi = uv.min(axis=1), uv.max(axis=1)
-        side = max(float((hi - lo).max()) * FRAME_MARGIN, 1e-9)
-        self.a = self.S / side
-        self.b = -self.a * (0.5 * (lo + hi) - 0.5 * side)
+        if self.fixed is None:
+            v, pixels = _view_of(x, self.S)
+        else:  # zoomed about the frame's centre by ``zoom``
+            v, pixels = self.fixed, _camera_pixels(self.fixed, x)
+            v = replace(v, a=v.a * self.zoom, b=self.S / 2 + self.zoom * (v.b - self.S / 2))
+        self.R, self.pos, self.f, self.cxy, self.near, self.a, self.b = v.R, v.pos, v.f, v.cxy, v.near, v.a, v.b
         return pixels
-
-    def _camera_pixels(self, x: np.ndarray) -> np.ndarray:
-        pc = (x - self.pos) @ self.R.T
-        d = np.maximum(-pc[..., 2], self.near)
-        return np.stack([self.cxy[0] + self.f * pc[..., 0] / d, self.cxy[1] - self.f * pc[..., 1] / d], -1)
 
     def camera_pixels(self, x: torch.Tensor) -> torch.Tensor:
         """World (normalised) points (..., 3) -> the camera's pixel coordinates (..., 2), before the framing."""
@@ -498,6 +531,7 @@ class _Params(torch.nn.Module):
         self.g_rot = torch.nn.Parameter(torch.zeros(3))
         self.g_roll = torch.nn.Parameter(torch.zeros(T))
         self.g_shift = torch.nn.Parameter(torch.zeros(T, 2))
+        self.g_zoom = torch.nn.Parameter(torch.zeros(()))  # log scale of a fixed framing (``lr_zoom``)
 
 
 def _node_transforms(pb: _Problem, p: _Params) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -706,6 +740,7 @@ def refine_sequence(
     progress: Any = None,
     anchor: tuple[np.ndarray, np.ndarray] | None = None,
     depth_ref: np.ndarray | None = None,
+    context: np.ndarray | None = None,
 ) -> RefineResult:
     """Refine ``init`` (T, N, 3), an animation of ``cond`` (N, 3) with ``faces`` (F, 3), so its silhouettes
     seen by the camera of DESIGN.md §3 match ``masks`` (T, S, S), the video's framed silhouettes.
@@ -718,8 +753,12 @@ def refine_sequence(
     ``w_anchor`` times each frame's weight (every point of the surface, as the silhouette terms see it).
     ``depth_ref`` (T, N, 3): the sequence whose node depths the depth term holds every pass to (default: ``init``
     with ``depth_to_start``, else each pass's own start).
+    ``context`` (T', N, 3): the other frames of the clip these frames are part of. The camera and the framing are
+    then those of the whole clip as it starts (``init`` and ``context``), held fixed (``frame_grad`` is off).
     """
     cfg = MODES[mode] if isinstance(mode, str) else mode
+    if context is not None:
+        cfg = replace(cfg, frame_grad=False)
     t_start = time.perf_counter()
     cond = np.asarray(cond, dtype=np.float64)
     init = np.asarray(init, dtype=np.float64)
@@ -748,7 +787,7 @@ def refine_sequence(
 
         res = _refine_level(cond, faces, init if res is None else res.frames, targets,
                             replace(lv, max_seconds=budget), seed, part, start_iou=first is None, anchor=anchor,
-                            depth_ref=depth_ref)
+                            depth_ref=depth_ref, context=context)
         first = res.iou_start if first is None else first
         done += n
         iters += res.iterations
@@ -760,11 +799,11 @@ def refine_sequence(
 def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: _Masks, cfg: RefineSettings,
                   seed: int, progress: Any, start_iou: bool = True,
                   anchor: tuple[np.ndarray, np.ndarray] | None = None,
-                  depth_ref: np.ndarray | None = None) -> RefineResult:
+                  depth_ref: np.ndarray | None = None, context: np.ndarray | None = None) -> RefineResult:
     """One embedded-deformation pass of :func:`refine_sequence` with ``cfg.nodes`` control nodes
     (``start_iou=False``: the start's IoU is not rendered, ``iou_start`` is empty)."""
     t_start = time.perf_counter()
-    pb = _Problem(cond, faces, init, masks, cfg, seed, anchor, depth_ref)
+    pb = _Problem(cond, faces, init, masks, cfg, seed, anchor, depth_ref, context)
     p = _Params(pb.T, len(pb.node_idx))
     iou_start = _iou(pb.render(pb.x0.numpy()), pb.fg) if start_iou else np.zeros(0)
     nbr = torch.as_tensor(pb.nbr)
@@ -778,6 +817,7 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
         {"params": [p.g_shift], "lr": cfg.lr_global_trans},
         {"params": [p.rot], "lr": 0.0},
         {"params": [p.trans], "lr": 0.0},
+        {"params": [p.g_zoom], "lr": 0.0 if pb.fixed is None else cfg.lr_zoom},
     ])
     losses: dict[str, float] = {}
     tgt = None
@@ -796,6 +836,7 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
         if it % cfg.cover_every == 0:  # refit camera and framing; which mask pixels the mesh misses
             with torch.no_grad():
                 x_all = _all_vertices(pb, p).double().numpy()
+                pb.zoom = float(p.g_zoom.detach().exp())
                 uv = pb.refit(x_all)
                 if cfg.frame_grad:
                     et, en = pb.extremes(uv)
@@ -808,6 +849,9 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
         Rn, cn, Rg, nodes = _node_transforms(pb, p)
         xp = _global(_apply(pb.Wp_apply, pb.xp0, Rn, cn), pb, Rg, p)  # (T, P, 3)
         fa = fb = None
+        if pb.fixed is not None:  # the fixed framing, zoomed about the frame's centre
+            z = p.g_zoom.exp()
+            fa, fb = pb.fixed.a * z, pb.S / 2 + z * (torch.as_tensor(pb.fixed.b, dtype=torch.float32) - pb.S / 2)
         if cfg.frame_grad:
             xe = _points_at(pb, p, et, en, Rn, cn, Rg)  # (4, 3)
             fa, fb = pb.framing(pb.camera_pixels(xe))
@@ -875,6 +919,7 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
             break
     with torch.no_grad():
         xn = _all_vertices(pb, p).double().numpy()
+    pb.zoom = float(p.g_zoom.detach().exp())
     pb.refit(xn)
     iou_end = _iou(pb.render(xn), pb.fg)
     if best[1] is not None and best[0] > iou_end.mean():
@@ -882,10 +927,11 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
         losses = best_losses
         with torch.no_grad():
             xn = _all_vertices(pb, p).double().numpy()
+        pb.zoom = float(p.g_zoom.detach().exp())
         pb.refit(xn)
         iou_end = _iou(pb.render(xn), pb.fg)
     frames = xn * pb.scale + pb.centre
-    return RefineResult(frames=frames, iou_start=iou_start, iou_end=iou_end, iterations=it + 1,
+    return RefineResult(frames=frames, iou_start=iou_start, iou_end=iou_end, iterations=it + 1 if total else 0,
                         seconds=time.perf_counter() - t_start, losses=losses)
 
 

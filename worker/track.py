@@ -8,18 +8,26 @@ problem. So the refinement starts there and grows outwards in time, as a tracker
 
 1. the *key frame* is the frame whose mask has the shape of the condition mesh's silhouette (each framed by
    its own box, so the subject's place in the video does not count): :func:`key_frame`;
-2. phase by phase, the frames within ``radius`` of the key frame are the tracked ones. Each phase is one
-   :func:`~worker.refine.refine_sequence` of the whole clip (the camera and the framing are the clip's);
-   frames tracked by the previous phase are held at their result (the refinement's anchor term, weight 1),
-   and every frame not tracked yet starts from the nearest tracked frame's pose, moved to its own centroid
-   (:func:`fill`);
-3. the last phase has every frame tracked; its result is the refinement's.
+2. a rigid stage (``iters_global``: per-frame roll and shift) of the whole clip puts every frame in its place;
+3. phase by phase, the frames within ``radius`` of the key frame are the tracked ones. Each phase is one
+   :func:`~worker.refine.refine_sequence` of those frames only, in the view (camera and framing) of the whole
+   clip as it stands at the phase's start, with a free zoom of that framing (``context``: while the frames not
+   tracked yet stand in a pose from elsewhere in the clip, its box is not the video's). Frames tracked by the
+   previous phase are held at their result (the refinement's anchor term, weight 1), and every frame not
+   tracked yet starts from the nearest tracked frame's pose, moved to its own centroid (:func:`fill`);
+4. the last phase refines the whole clip, every frame tracked and held, in its own view; its result is the
+   refinement's.
 
 Why these radii (4, 12, 28, then all): a ring of 6 frames and then 14 (radii 6, 20, all) lost the flamingo's
 wings again (EucD 0.362 = the static mesh's), as the pose changes too much across a ring for the nearest
-tracked pose to be in the right basin. Each phase costs one refinement, so tracking costs about 4 × ``fast``.
-Measured in session 31 (docs/refine.md): GT-rendered masks of the dev clips, ``fast``, EucD 0.223 → 0.169,
-IoU 0.850 → 0.902.
+tracked pose to be in the right basin. Measured in session 31 (docs/refine.md), every phase then a refinement of
+the whole clip: GT-rendered masks of the dev clips, ``fast``, EucD 0.223 → 0.169, IoU 0.850 → 0.902; about 3.5 ×
+the time of one ``fast``. Only the span of each phase (session 32), the same figures for 0.6 × that time: 16
+engine clips, ``fast``, EucD 0.143 against 0.153 (static 0.184), IoU 0.920 against 0.929, edge distortion 0.033
+against 0.040, 21.7 s against 26.0 s per clip; the 64-frame capsule of ``bench/bench_refine.py``, 31-35 s against
+42-47 s; the dev videos (seed 0) EucD 0.166 against 0.156, IoU 0.909 against 0.906, 2.1 × the static start's
+refinement against 3.5 ×. Without the zoom the span phases' fixed framing moved a chained window's anchored frames
+off the anchor: 0.055 (0.041 with it, 0.025 refining the whole clip; ``tests/worker/test_track.py``).
 """
 
 from __future__ import annotations
@@ -92,34 +100,51 @@ def track_sequence(
     radii: tuple[int, ...] = TRACK_RADII,
 ) -> tuple[RefineResult, dict[str, Any]]:
     """:func:`~worker.refine.refine_sequence` of ``init`` (T, N, 3), tracked out from the key frame (module
-    docstring) -> (the last phase's frames, with the first phase's start IoU and every phase's iterations and
-    time; ``{"key_frame", "radii", "iterations"}``).
+    docstring) -> (the last phase's frames, with the whole start's IoU and every phase's iterations and time;
+    ``{"key_frame", "radii", "iterations"}``).
 
     ``anchor`` (a chained window's shared frames, the first A): the key frame is then frame 0, since those
     frames are already animated, and they stay held to the anchor with its own weights in every phase.
-    The rigid stage (``cfg.iters_global``) runs in the first phase only.
     """
     init = np.asarray(init, dtype=np.float64)
+    masks = np.asarray(masks, dtype=np.float32)
     T = init.shape[0]
     k = 0 if anchor is not None else key_frame(cond, faces, masks)[0]
     steps = [r for r in radii if r < T - 1] + [T]
+    n_parts = len(steps) + 1
     t0 = time.perf_counter()
-    cur, held, res, iterations, iou_start = init, None, None, 0, None
-    for i, r in enumerate(steps):
+    iterations, iou_start = 0, None
+
+    def run(i: int, lo: int, hi: int, x: np.ndarray, held: np.ndarray | None, c: RefineSettings,
+            context: np.ndarray | None = None) -> RefineResult:
+        nonlocal iterations, iou_start
         w = np.zeros(T) if held is None else held.astype(np.float64)
-        frames = cur.copy()
+        frames = x.copy()
         if anchor is not None:  # the chain's own anchor wins on its frames
             a = len(anchor[1])
             frames[:a] = np.where(np.asarray(anchor[1])[:, None, None] > 0, anchor[0], frames[:a])
             w[:a] = np.maximum(w[:a], anchor[1])
-        part = None if progress is None else (lambda f, i=i: progress((i + f) / len(steps)))
-        res = refine_sequence(cond, faces, cur, masks, cfg if i == 0 else replace(cfg, iters_global=0), seed=seed,
-                              progress=part, anchor=None if not w.any() else (frames, w), depth_ref=depth_ref)
+        w, frames = w[lo:hi], frames[lo:hi]
+        part = None if progress is None else (lambda f: progress((i + f) / n_parts))
+        res = refine_sequence(cond, faces, x[lo:hi], masks[lo:hi], c, seed=seed, progress=part,
+                              anchor=None if not w.any() else (frames, w), context=context,
+                              depth_ref=None if depth_ref is None else depth_ref[lo:hi])
         iterations += res.iterations
         iou_start = res.iou_start if iou_start is None else iou_start
+        return res
+
+    # the rigid stage of the whole clip places every frame (nodes as the first pass; its start IoU is the result's)
+    cur = run(0, 0, T, init, None, replace(cfg, nodes=cfg.coarse[0][0] if cfg.coarse else cfg.nodes, coarse=(),
+                                           iters=0)).frames
+    held, deform = None, replace(cfg, iters_global=0)
+    for i, r in enumerate(steps):
+        lo, hi = max(k - r, 0), min(k + r + 1, T)
+        context = np.concatenate([cur[:lo], cur[hi:]]) if hi - lo < T else None
+        res = run(i + 1, lo, hi, cur, held, deform, context)
+        cur = cur.copy()
+        cur[lo:hi] = res.frames
         held = np.abs(np.arange(T) - k) <= r
-        cur = fill(res.frames, held)
-    assert res is not None
-    # the last phase's result, with the whole tracking's start IoU, iterations and time
+        cur = fill(cur, held)
+    # the last phase's result (the whole clip), with the whole tracking's start IoU, iterations and time
     res = replace(res, iou_start=iou_start, iterations=iterations, seconds=time.perf_counter() - t0)
     return res, {"key_frame": k, "radii": steps, "iterations": iterations}
