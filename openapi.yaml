@@ -236,9 +236,9 @@ paths:
                 refine_start:
                   default: auto
                   description: 'Refine from the model''s output, the static mesh,
-                    or whichever fits the video better; track: from the static mesh,
-                    tracked outwards in time from the frame it fits (about 4x the
-                    time).'
+                    or whichever fits the video better (refine=full on one window:
+                    track); track: from the static mesh, tracked outwards in time
+                    from the frame it fits (about 2x the time of fast).'
                   enum:
                   - auto
                   - model
@@ -905,8 +905,9 @@ components:
           - track
           title: Refine Start
           description: 'Refine from the model''s output, the static mesh, or whichever
-            fits the video better; track: from the static mesh, tracked outwards in
-            time from the frame it fits (about 4x the time).'
+            fits the video better (refine=full on one window: track); track: from
+            the static mesh, tracked outwards in time from the frame it fits (about
+            2x the time of fast).'
           default: auto
       additionalProperties: false
       type: object

@@ -3,7 +3,7 @@
 A 5,002-vertex capsule "arm" that swings and bends over 64 frames is rendered with the training-data
 recipe (DESIGN.md §3 camera and framing, S = 128 as the small preset). What is timed is the job's refine
 stage (``worker.refine.refine_for_job``, start ``auto``) with a stand-in for the model's output: the same
-motion at half its amplitude. ``full`` runs several refinements there and keeps the best (``full_runs``).
+motion at half its amplitude. ``full`` there is the tracked plan (``full_runs``: ``auto`` on one window).
 Prints, per mode, the median wall time of ``--runs`` runs (with ``--threads`` torch and numba threads), the
 process CPU time, the iterations run, the silhouette IoU after, and each refinement of the stage.
 

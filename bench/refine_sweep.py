@@ -23,7 +23,8 @@ case), instead of by a camera fitted to that frame. ``--restarts N`` / ``--artic
 (:func:`worker.refine.refine_for_job` from the static mesh) with N restarts and, for a frame, the part search
 of pose retargeting (what an image job runs).
 ``--start track``: the job's step with ``refine_start=track`` (the static mesh, refined outwards in time from the
-frame it fits best, worker/track.py), with ``--mode``'s settings or the ``--set`` ones.
+frame it fits best, worker/track.py): the job's plan of ``--mode`` (``full``: the tracked ``fast``, ``POLISH`` and the
+final polish), or one tracked refinement with the ``--set`` settings.
 ``--start model``: the bundled model's sample on the clip's masks (that seed, the preset's steps and guidance)
 is the start, and ``--job`` runs the job's step as a pipeline job does by default (start ``auto``: model or
 static mesh, whichever fits better; ``full`` refines from both). ``--log FILE`` writes each job's
@@ -150,7 +151,9 @@ def main() -> None:
                 start = runner.animate(wv, wf, masks, seed=seed).frames
             t0 = time.perf_counter()
             if a.restarts > 1 or a.articulate or a.job or a.start == "track":
-                job = refine_for_job(wv, wf, start, masks, iou_fn, a.mode if a.job and not over else cfg,
+                # a mode by its name runs the job's plan for it (``full``: several refinements and a polish)
+                named = (a.job or a.start == "track") and not over
+                job = refine_for_job(wv, wf, start, masks, iou_fn, a.mode if named else cfg,
                                      {"static": "static", "truth": "model", "model": "auto", "track": "track"}[a.start],
                                      seed=seed, restarts=a.restarts,
                                      articulate=a.articulate)

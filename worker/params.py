@@ -59,8 +59,9 @@ class AnimateParams(BaseModel):
         "off", description="Test-time silhouette refinement of the model's output (docs/refine.md)."
     )
     refine_start: Literal["auto", "model", "static", "track"] = Field(
-        "auto", description="Refine from the model's output, the static mesh, or whichever fits the video better;"
-        " track: from the static mesh, tracked outwards in time from the frame it fits (about 4x the time)."
+        "auto", description="Refine from the model's output, the static mesh, or whichever fits the video better"
+        " (refine=full on one window: track); track: from the static mesh, tracked outwards in time from the frame"
+        " it fits (about 2x the time of fast)."
     )
 
     @field_validator("chroma")

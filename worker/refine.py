@@ -954,12 +954,21 @@ FINAL_SMOOTH_FRAMES = 1.0
 FINAL_POLISH = replace(POLISH, w_acc_points=10.0)
 
 
-def full_runs(chosen: str, auto: bool) -> list[tuple[str, int]]:
+def full_runs(chosen: str, auto: bool, chained: bool = False) -> list[tuple[str, int]]:
     """The (start, seed offset) pairs ``full`` refines from on a video (no part search). Each is refined by
     ``fast`` and then by :data:`POLISH` from that result; the job keeps the highest mean IoU of all of them.
 
-    The first pair is the ``fast`` job's own refinement, so ``full`` never ends below ``fast``; the second is
-    the other start (``auto``) or the same start with the next seed (a start the user chose). Why (session 26,
+    ``auto`` on a single window (not ``chained``), or ``track`` chosen: one start, the static mesh, whose ``fast``
+    is tracked out from the key frame (worker/track.py). Session 32, dev videos, ``rdmesh eval --refine full
+    --track`` at seed 0: EucD 0.159 (0.696 × static) against 0.249 from the model and 0.227 from the static mesh
+    (the two starts of the plan below), IoU 0.934 against 0.902 / 0.904, edge distortion 0.061 against 0.094 /
+    0.064, every clip below static and each clip's IoU above ``fast``'s from the model (the start ``auto`` chose
+    there), 52 s per clip against 70 / 68 s. On 8 engine clips (GT-rendered masks, ``bench/refine_sweep.py``) about
+    the same as the plan below: EucD 0.164 against 0.160, IoU 0.947 against 0.954, edge 0.030 against 0.050.
+    Chained windows keep the plan below: tracking from their start is not measured on videos yet.
+
+    Otherwise the first pair is the ``fast`` job's own refinement, so ``full`` never ends below ``fast``; the second
+    is the other start (``auto``) or the same start with the next seed (a start the user chose). Why (session 26,
     docs/refine.md): from a far pose the minimum a refinement ends in changes with the start, the samples and
     the settings (dev flamingo from the model: 0.64-0.78 over three seeds of ``fast``), and ``full``'s settings
     alone, which fit masks rendered from the truth best, ended below ``fast`` on the dev videos (0.835 against
@@ -971,7 +980,7 @@ def full_runs(chosen: str, auto: bool) -> list[tuple[str, int]]:
     0.895 / 0.896 -> 0.904 / 0.904 / 0.905 from the static mesh; ``bench_refine.py``'s ``full`` 31.1 -> about
     42 s, inside issue 9's 60 s (docs/refine.md, session 28).
     """
-    if chosen == "track":  # the tracking is its own search over starts, at about 4 refinements' cost
+    if chosen == "track" or (auto and not chained):  # the tracking is its own search over starts
         return [("track", 0)]
     other = "static" if chosen == "model" else "model"
     return [(chosen, 0), (other, 0) if auto else (chosen, 1)]
@@ -1074,7 +1083,7 @@ def refine_for_job(
     plan = [(chosen, init, seed + k, [(name, searched)]) for k in range(n)]
     if mode == "full" and not articulate:
         plan = [(st, starts_of[st], seed + k, [("fast", MODES["fast"]), ("polish", POLISH)])
-                for st, k in full_runs(chosen, start == "auto")]
+                for st, k in full_runs(chosen, start == "auto", chained=anchor is not None)]
     final_polish = mode == "full" and not articulate
     stages = sum(len(item[3]) for item in plan)
     runs_n = stages + 1 if articulate or final_polish else stages  # the unsearched start's or the final polish

@@ -25,6 +25,7 @@ from worker.refine import (
     acceleration,
     contact_edges,
     edge_distortion,
+    full_runs,
     jitter,
     mesh_edges,
     part_separation,
@@ -258,20 +259,23 @@ def test_job_step_restarts_keep_the_best_fit(scene) -> None:
 
 
 def test_full_on_a_video_keeps_the_best_of_fast_and_its_polish_from_two_starts(scene) -> None:
-    """``full`` on a video: ``fast`` and then :data:`worker.refine.POLISH` from that result, from the job's start
-    and from the other one (``auto``), or twice from the chosen start with seeds seed and seed + 1; then the best
-    of the four smoothed and polished once more with seed + 2 (``final``). The step keeps the highest mean IoU of
-    the five, and the first of them is exactly what a ``fast`` job gives."""
+    """``full`` on a chained window or from a start the user chose: ``fast`` and then :data:`worker.refine.POLISH`
+    from that result, from the job's start and from the other one (``auto``), or twice from the chosen start with
+    seeds seed and seed + 1; then the best of the four smoothed and polished once more with seed + 2 (``final``).
+    The step keeps the highest mean IoU of the five, and the first of them is exactly what a ``fast`` job gives.
+    On a single window ``auto`` tracks instead (:func:`worker.refine.full_runs`)."""
     cond, faces = scene["cond"], scene["faces"]
     seq, masks = scene["seq"][::2], scene["masks"][::2]  # 8 frames: four refinements stay quick
     shaky = seq + np.random.default_rng(2).normal(0.0, 0.04, seq.shape)
+    anchor = (seq[:2], np.array([1.0, 0.5]))  # a chained window's shared frames
 
     def iou_fn(x: np.ndarray) -> np.ndarray:
         return _iou(x, faces, masks)
 
     seen: list[float] = []
-    fast = refine_for_job(cond, faces, shaky, masks, iou_fn, "fast", "auto", seed=3).report
-    full = refine_for_job(cond, faces, shaky, masks, iou_fn, "full", "auto", seed=3, progress=seen.append).report
+    fast = refine_for_job(cond, faces, shaky, masks, iou_fn, "fast", "auto", seed=3, anchor=anchor).report
+    full = refine_for_job(cond, faces, shaky, masks, iou_fn, "full", "auto", seed=3, progress=seen.append,
+                          anchor=anchor).report
     chosen = fast["start"]
     other = "static" if chosen == "model" else "model"
     first_four = max(full["runs"][:4], key=lambda r: r["iou"])
@@ -287,6 +291,7 @@ def test_full_on_a_video_keeps_the_best_of_fast_and_its_polish_from_two_starts(s
     assert [(r["settings"], r["start"], r["seed"]) for r in pinned["runs"]] == [
         ("fast", "static", 3), ("polish", "static", 3), ("fast", "static", 4), ("polish", "static", 4),
         ("final", "static", 5)]
+    assert full_runs("model", True) == [("track", 0)] and full_runs("model", False) == [("model", 0), ("model", 1)]
 
 
 def test_job_step_keeps_the_rest_shape_not_the_condition_pose(scene) -> None:

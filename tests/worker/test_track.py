@@ -110,7 +110,7 @@ def test_tracking_reaches_the_frames_far_from_the_condition_pose(scene) -> None:
 
 def test_the_job_step_tracks_from_the_static_mesh(scene) -> None:
     """``refine_start="track"``: the job's step runs the tracking, reports its key frame, and in ``full``
-    polishes that one start (no second start)."""
+    (there with ``refine_start="auto"``, which tracks on a single window) polishes that one start."""
     cond, faces, masks = scene["cond"], scene["faces"], scene["masks"][::2]
     static = np.repeat(cond[None], len(masks), axis=0)
 
@@ -121,7 +121,8 @@ def test_the_job_step_tracks_from_the_static_mesh(scene) -> None:
     assert fast["start"] == "track" and fast["track"]["key_frame"] == len(masks) - 1
     assert fast["track"]["radii"] == [4, len(masks)] and fast["iterations"] == fast["track"]["iterations"]
     assert fast["silhouette_iou_after"]["mean"] > fast["start_iou"]["static"]
-    full = refine_for_job(cond, faces, static, masks, iou_fn, "full", "track", seed=1).report
+    # ``full`` with the start left to the job tracks too, on a single window (worker.refine.full_runs)
+    full = refine_for_job(cond, faces, static, masks, iou_fn, "full", "auto", seed=1).report
     assert [(r["settings"], r["start"]) for r in full["runs"]] == [("fast", "track"), ("polish", "track"),
                                                                   ("final", "track")]
 
