@@ -38,8 +38,7 @@ from model.camera import fit_camera
 from model.silhouette import FOREGROUND_THRESHOLD, FRAME_MARGIN, rasterise_sequence
 
 __all__ = ["AFTER_SEARCH_SOFTER", "MODES", "RefineResult", "RefineSettings", "acceleration", "after_search",
-           "contact_edges", "edge_distortion", "jitter", "mesh_edges", "part_separation",
-           "refine_sequence"]
+           "contact_edges", "edge_distortion", "jitter", "mesh_edges", "part_separation", "refine_sequence"]
 
 
 @dataclass(frozen=True)
@@ -460,8 +459,9 @@ class _Problem:
             dtype=torch.float32)
         self.c0 = self.x0.mean(dim=1)  # (T, 3) centroid of each start frame
         # When these frames are part of a clip (the rest of it: ``context``), the view of the whole clip as it
-        # starts, held fixed. Refitted over the whole clip at each refit, the tracking (worker/track.py) took 1.3 ×
-        # as long for the same figures (data/engine16, `fast`: EucD 0.154 against 0.157, IoU 0.916 against 0.925).
+        # starts, held fixed but for a zoom (``lr_zoom``). Refitted over the whole clip at each refit instead (no zoom),
+        # the tracking (worker/track.py) took 1.3 × as long for about the same figures (data/engine16, `fast`, both
+        # without the zoom: EucD 0.154 against 0.157, IoU 0.916 against 0.925).
         self.zoom = 1.0  # the fixed framing's scale (the optimised ``g_zoom``, exponentiated)
         self.fixed = None if context is None else _view_of(np.concatenate(
             [x0, (np.asarray(context, dtype=np.float64) - self.centre) / self.scale]), self.S)[0]
@@ -754,7 +754,8 @@ def refine_sequence(
     ``depth_ref`` (T, N, 3): the sequence whose node depths the depth term holds every pass to (default: ``init``
     with ``depth_to_start``, else each pass's own start).
     ``context`` (T', N, 3): the other frames of the clip these frames are part of. The camera and the framing are
-    then those of the whole clip as it starts (``init`` and ``context``), held fixed (``frame_grad`` is off).
+    then those of the whole clip as it starts (``init`` and ``context``), held fixed but for a zoom of the framing
+    about the frame's centre (``lr_zoom``; ``frame_grad`` is off).
     """
     cfg = MODES[mode] if isinstance(mode, str) else mode
     if context is not None:
