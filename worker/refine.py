@@ -384,6 +384,11 @@ def _view_of(x: np.ndarray, S: int) -> tuple[_View, np.ndarray]:
     return replace(v, a=a, b=-a * (0.5 * (lo + hi) - 0.5 * side)), pixels
 
 
+def _zoomed(a: Any, b: Any, z: Any, S: int) -> tuple[Any, Any]:
+    """The framing ``a`` (scale), ``b`` (2,) zoomed by ``z`` about the centre of the S × S frame (numpy or torch)."""
+    return a * z, S / 2 + z * (b - S / 2)
+
+
 def _camera_pixels(v: _View, x: np.ndarray) -> np.ndarray:
     pc = (x - v.pos) @ v.R.T
     d = np.maximum(-pc[..., 2], v.near)
@@ -462,21 +467,21 @@ class _Problem:
         # starts, held fixed but for a zoom (``lr_zoom``). Refitted over the whole clip at each refit instead (no zoom),
         # the tracking (worker/track.py) took 1.3 × as long for about the same figures (data/engine16, `fast`, both
         # without the zoom: EucD 0.154 against 0.157, IoU 0.916 against 0.925).
-        self.zoom = 1.0  # the fixed framing's scale (the optimised ``g_zoom``, exponentiated)
         self.fixed = None if context is None else _view_of(np.concatenate(
             [x0, (np.asarray(context, dtype=np.float64) - self.centre) / self.scale]), self.S)[0]
         self.refit(x0)
 
-    def refit(self, x: np.ndarray) -> np.ndarray:
+    def refit(self, x: np.ndarray, zoom: float = 1.0) -> np.ndarray:
         """The video's camera and framing for the sequence ``x`` (T, N, 3), as DESIGN.md §3 makes them
-        (:func:`_view_of`), or the fixed view of the clip they are part of.
+        (:func:`_view_of`), or the fixed view of the clip they are part of, its framing zoomed by ``zoom``.
         Returns the camera pixels (T, N, 2) of ``x``, before the framing.
         """
         if self.fixed is None:
             v, pixels = _view_of(x, self.S)
-        else:  # zoomed about the frame's centre by ``zoom``
-            v, pixels = self.fixed, _camera_pixels(self.fixed, x)
-            v = replace(v, a=v.a * self.zoom, b=self.S / 2 + self.zoom * (v.b - self.S / 2))
+        else:
+            pixels = _camera_pixels(self.fixed, x)
+            a, b = _zoomed(self.fixed.a, self.fixed.b, zoom, self.S)
+            v = replace(self.fixed, a=a, b=b)
         self.R, self.pos, self.f, self.cxy, self.near, self.a, self.b = v.R, v.pos, v.f, v.cxy, v.near, v.a, v.b
         return pixels
 
@@ -823,6 +828,7 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
     losses: dict[str, float] = {}
     tgt = None
     outline = None
+    fixed_b = None if pb.fixed is None else torch.as_tensor(pb.fixed.b, dtype=torch.float32)
     it = 0
     # The best fit seen at a refit. Between refits the framing follows the four extreme points of the last one,
     # and when other points become the extremes the next refit can frame the subject otherwise: on the dev
@@ -837,8 +843,7 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
         if it % cfg.cover_every == 0:  # refit camera and framing; which mask pixels the mesh misses
             with torch.no_grad():
                 x_all = _all_vertices(pb, p).double().numpy()
-                pb.zoom = float(p.g_zoom.detach().exp())
-                uv = pb.refit(x_all)
+                uv = pb.refit(x_all, float(p.g_zoom.detach().exp()))
                 if cfg.frame_grad:
                     et, en = pb.extremes(uv)
                     et, en = torch.as_tensor(et), torch.as_tensor(en)
@@ -850,9 +855,8 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
         Rn, cn, Rg, nodes = _node_transforms(pb, p)
         xp = _global(_apply(pb.Wp_apply, pb.xp0, Rn, cn), pb, Rg, p)  # (T, P, 3)
         fa = fb = None
-        if pb.fixed is not None:  # the fixed framing, zoomed about the frame's centre
-            z = p.g_zoom.exp()
-            fa, fb = pb.fixed.a * z, pb.S / 2 + z * (torch.as_tensor(pb.fixed.b, dtype=torch.float32) - pb.S / 2)
+        if fixed_b is not None:  # the fixed framing, zoomed
+            fa, fb = _zoomed(pb.fixed.a, fixed_b, p.g_zoom.exp(), pb.S)
         if cfg.frame_grad:
             xe = _points_at(pb, p, et, en, Rn, cn, Rg)  # (4, 3)
             fa, fb = pb.framing(pb.camera_pixels(xe))
@@ -920,16 +924,14 @@ def _refine_level(cond: np.ndarray, faces: np.ndarray, init: np.ndarray, masks: 
             break
     with torch.no_grad():
         xn = _all_vertices(pb, p).double().numpy()
-    pb.zoom = float(p.g_zoom.detach().exp())
-    pb.refit(xn)
+    pb.refit(xn, float(p.g_zoom.detach().exp()))
     iou_end = _iou(pb.render(xn), pb.fg)
     if best[1] is not None and best[0] > iou_end.mean():
         p.load_state_dict(best[1])
         losses = best_losses
         with torch.no_grad():
             xn = _all_vertices(pb, p).double().numpy()
-        pb.zoom = float(p.g_zoom.detach().exp())
-        pb.refit(xn)
+        pb.refit(xn, float(p.g_zoom.detach().exp()))
         iou_end = _iou(pb.render(xn), pb.fg)
     frames = xn * pb.scale + pb.centre
     return RefineResult(frames=frames, iou_start=iou_start, iou_end=iou_end, iterations=it + 1 if total else 0,

@@ -113,11 +113,11 @@ def track_sequence(
     steps = [r for r in radii if r < T - 1] + [T]
     n_parts = len(steps) + 1
     t0 = time.perf_counter()
-    iterations, iou_start = 0, None
+    iterations = 0
 
     def run(i: int, lo: int, hi: int, x: np.ndarray, held: np.ndarray | None, c: RefineSettings,
             context: np.ndarray | None = None) -> RefineResult:
-        nonlocal iterations, iou_start
+        nonlocal iterations
         w = np.zeros(T) if held is None else held.astype(np.float64)
         frames = x.copy()
         if anchor is not None:  # the chain's own anchor wins on its frames
@@ -130,21 +130,20 @@ def track_sequence(
                               anchor=None if not w.any() else (frames, w), context=context,
                               depth_ref=None if depth_ref is None else depth_ref[lo:hi])
         iterations += res.iterations
-        iou_start = res.iou_start if iou_start is None else iou_start
         return res
 
     # the rigid stage of the whole clip places every frame (nodes as the first pass; its start IoU is the result's)
-    cur = run(0, 0, T, init, None, replace(cfg, nodes=cfg.coarse[0][0] if cfg.coarse else cfg.nodes, coarse=(),
-                                           iters=0)).frames
+    rigid = run(0, 0, T, init, None, replace(cfg, nodes=cfg.coarse[0][0] if cfg.coarse else cfg.nodes, coarse=(),
+                                             iters=0))
+    cur = rigid.frames
     held, deform = None, replace(cfg, iters_global=0)
     for i, r in enumerate(steps):
         lo, hi = max(k - r, 0), min(k + r + 1, T)
         context = np.concatenate([cur[:lo], cur[hi:]]) if hi - lo < T else None
         res = run(i + 1, lo, hi, cur, held, deform, context)
-        cur = cur.copy()
-        cur[lo:hi] = res.frames
+        cur[lo:hi] = res.frames  # ``cur`` is this function's own array (the rigid stage's result, then fill's)
         held = np.abs(np.arange(T) - k) <= r
         cur = fill(cur, held)
     # the last phase's result (the whole clip), with the whole tracking's start IoU, iterations and time
-    res = replace(res, iou_start=iou_start, iterations=iterations, seconds=time.perf_counter() - t0)
+    res = replace(res, iou_start=rigid.iou_start, iterations=iterations, seconds=time.perf_counter() - t0)
     return res, {"key_frame": k, "radii": steps, "iterations": iterations}
